@@ -1,0 +1,286 @@
+"""Adaptive Kalman filter by covariance matching (paper Sec. III-C, Eqs. 11-12).
+
+The filter tracks a state ``x`` (n,) — here the body velocity ``[vx, vy, omega]`` — with a linear
+transition ``F`` (n, n) and observation ``H`` (m, n). It runs on a fixed clock of ``dt`` seconds:
+every step predicts, and a step updates only when an observation arrives. Between observations
+(a slow sensor, or a sensor that has cut out) the covariance therefore grows by ``Q`` per step,
+which is what lets APE see cut-out (Sec. V-A).
+
+Every array carries a leading batch axis B, so one object filters B independent executions at
+once (a study, vectorised) or one live stream (B = 1).
+
+Choices the paper leaves open, and why (also in docs/METHOD.md):
+
+* **Transition model.** Constant velocity, ``F = I``: the AKF has no knowledge of the commanded
+  motion, as on the robot, and all accelerations are process noise.
+* **Q per filter step.** Eq. 11 averages state corrections ``Δx = x⁺ - x⁻``. A correction made
+  after ``k`` silent steps accounts for ``k`` steps of process noise, so each outer product is
+  divided by ``k`` before it enters the window. Otherwise a 20 Hz sensor would inflate Q tenfold
+  against a 200 Hz one and APE would punish slow sensors twice.
+* **Q floor.** Covariance matching is self-consistent at *any* gain: if Q shrinks, corrections
+  shrink and Q shrinks further. With a near-perfect sensor (R0 = 1e-6 at θ = 0) Q collapses, the
+  gain collapses, and the filter lags every change of speed: SSE would be worst where APE is
+  best, and a tuner would walk straight there. Q is floored per axis at ``(q_floor_scale *
+  max_accel * dt)²``: the velocity change of the robot's largest acceleration over one step,
+  which the filter must always be able to follow. This is physical, not a tuning knob.
+* **R floor.** ``r_floor`` (default 1e-10 per axis) keeps R positive definite when residuals
+  vanish; it is far below any sensor's noise.
+* **Diagonal or full.** By default only the diagonals of the window estimates are used: the
+  axes' noises are independent in the models here, and a full 3x3 estimate from 20 samples is
+  noisy and can lose definiteness. ``diagonal=False`` uses the full symmetric estimate with
+  eigenvalues floored.
+* **Windows.** ``W_Q = W_R = 20`` updates (0.1 s at 200 Hz): long enough to average noise, short
+  enough to follow the speed-dependent R across the profile's 1-3 s segments. Windows are
+  pre-filled with the initial Q/R so estimates start at the initial values, not at zero.
+* **Initial values.** ``x0 = 0`` (the robot starts at rest, Sec. IV-D), ``P0 = 1e-2 I``,
+  ``Q = floor``, ``R = 1e-2 I``: pessimistic, so the first second of standing still lets R fall
+  to what the sensor really delivers.
+
+With ``adapt=False`` this is a plain Kalman filter, identical to filterpy's ``KalmanFilter``
+(Joseph-form update) — the test oracle.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from perception.trajectory import DEFAULT_DT
+
+_LOG_2PI = float(np.log(2.0 * np.pi))
+
+
+@dataclass(frozen=True)
+class AKFConfig:
+    """Settings of the adaptive filter; units are those of the state (m/s, rad/s here)."""
+
+    dt: float = DEFAULT_DT
+    window_q: int = 20
+    window_r: int = 20
+    #: per-axis largest acceleration (state units / s²), sets the Q floor
+    max_accel: tuple[float, ...] = (2.0, 2.0, 4.0)
+    q_floor_scale: float = 1.0
+    #: Q is also capped at ``(q_ceiling_scale * max_accel * dt)²`` (None: no cap)
+    q_ceiling_scale: float | None = 1.0
+    r_floor: float = 1e-10
+    p0: float = 1e-4
+    r_init: float = 1e-2
+    adapt: bool = True
+    diagonal: bool = True
+    #: "innovation": R = mean(e eᵀ - H P⁻ Hᵀ) over the window; "residual": Eq. 12 as printed
+    r_method: str = "innovation"
+
+    def __post_init__(self) -> None:
+        if self.window_q < 1 or self.window_r < 1:
+            raise ValueError("AKF windows must be at least 1")
+        if not self.dt > 0:
+            raise ValueError("AKF dt must be positive")
+
+    @property
+    def q_floor(self) -> np.ndarray:
+        """Per-axis process noise floor per step, shape (n,)."""
+        return (self.q_floor_scale * np.asarray(self.max_accel, dtype=float) * self.dt) ** 2
+
+    @property
+    def q_ceiling(self) -> np.ndarray:
+        """Per-axis process noise cap per step, shape (n,); +inf when uncapped."""
+        if self.q_ceiling_scale is None:
+            return np.full(len(self.max_accel), np.inf)
+        return (self.q_ceiling_scale * np.asarray(self.max_accel, dtype=float) * self.dt) ** 2
+
+
+@dataclass
+class AdaptiveKalmanFilter:
+    """A batch of B filters sharing ``F``, ``H`` and configuration.
+
+    State: ``x`` (B, n), ``P`` (B, n, n), ``Q`` (B, n, n), ``R`` (B, m, m).
+    """
+
+    config: AKFConfig = field(default_factory=AKFConfig)
+    batch: int = 1
+    F: np.ndarray | None = None
+    H: np.ndarray | None = None
+    x0: np.ndarray | None = None
+    P0: np.ndarray | None = None
+    Q0: np.ndarray | None = None
+    R0: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        c = self.config
+        n = len(c.max_accel) if self.F is None else np.asarray(self.F).shape[0]
+        self.F = np.eye(n) if self.F is None else np.asarray(self.F, dtype=float)
+        self.H = np.eye(n) if self.H is None else np.asarray(self.H, dtype=float)
+        m = self.H.shape[0]
+        self.n, self.m = n, m
+        if self.adapting and len(c.max_accel) != n:
+            raise ValueError(f"max_accel has {len(c.max_accel)} axes, the state has {n}")
+        b = self.batch
+        self.x = _batched(self.x0, (b, n), np.zeros(n))
+        self.P = _batched(self.P0, (b, n, n), c.p0 * np.eye(n))
+        q_default = np.diag(c.q_floor) if len(c.max_accel) == n else np.eye(n) * 1e-4
+        self.Q = _batched(self.Q0, (b, n, n), q_default)
+        self.R = _batched(self.R0, (b, m, m), c.r_init * np.eye(m))
+        self._q_floor = c.q_floor if len(c.max_accel) == n else np.zeros(n)
+        self._q_ceil = c.q_ceiling if len(c.max_accel) == n else np.full(n, np.inf)
+        # Sliding windows (Eqs. 11-12). Until a window is full its estimate is the mean of the
+        # samples it has, so a pessimistic initial R is forgotten after the first update.
+        self._q_win = np.zeros((b, c.window_q, n, n))
+        self._r_win = np.zeros((b, c.window_r, m, m))
+        self._count = np.zeros(b, dtype=int)
+        self._since_update = np.zeros(b, dtype=int)
+        self._rows = np.arange(b)
+        self._eye_n = np.eye(n)
+
+    @property
+    def adapting(self) -> bool:
+        return self.config.adapt
+
+    def predict(self) -> None:
+        """One filter-clock step: ``x⁻ = F x``, ``P⁻ = F P Fᵀ + Q``."""
+        F = self.F
+        self.x = self.x @ F.T
+        self.P = F @ self.P @ F.T + self.Q
+        self._since_update += 1
+
+    def update(self, z: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+        """Fuse observations ``z`` (B, m) where ``mask`` (B,) is True.
+
+        Returns the observation log-likelihood under the predicted innovation covariance
+        ``S = H P⁻ Hᵀ + R`` for each row, NaN where no observation was fused.
+        """
+        z = np.asarray(z, dtype=float).reshape(self.batch, self.m)
+        mask = np.ones(self.batch, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
+        if not mask.any():
+            return np.full(self.batch, np.nan)
+        H, R = self.H, self.R
+        x_prior, P_prior = self.x, self.P
+        innov = z - x_prior @ H.T
+        S = H @ P_prior @ H.T + R
+        S_inv = np.linalg.inv(S)
+        K = P_prior @ H.T @ S_inv
+        x_post = x_prior + np.einsum("bij,bj->bi", K, innov)
+        IKH = self._eye_n - K @ H
+        P_post = IKH @ P_prior @ np.swapaxes(IKH, 1, 2) + K @ R @ np.swapaxes(K, 1, 2)
+        P_post = 0.5 * (P_post + np.swapaxes(P_post, 1, 2))
+        _, logdet = np.linalg.slogdet(S)
+        maha = np.einsum("bi,bij,bj->b", innov, S_inv, innov)
+        loglik = -0.5 * (self.m * _LOG_2PI + logdet + maha)
+
+        m3 = mask[:, None, None]
+        if self.adapting:
+            self._adapt(mask, x_post - x_prior, innov, z - x_post @ H.T, P_prior, P_post)
+        self.x = np.where(mask[:, None], x_post, x_prior)
+        self.P = np.where(m3, P_post, P_prior)
+        self._since_update = np.where(mask, 0, self._since_update)
+        return np.where(mask, loglik, np.nan)
+
+    def _adapt(
+        self,
+        mask: np.ndarray,
+        dx: np.ndarray,
+        innov: np.ndarray,
+        resid: np.ndarray,
+        P_prior: np.ndarray,
+        P_post: np.ndarray,
+    ) -> None:
+        """Covariance matching: Eq. 11 for Q (per step), Eq. 12 for R, on rows in ``mask``."""
+        c = self.config
+        rows = self._rows[mask]
+        H = self.H
+        steps = np.maximum(self._since_update[mask], 1)[:, None, None]
+        count = self._count[rows]
+        self._q_win[rows, count % c.window_q] = _outer(dx[mask]) / steps
+        if c.r_method == "residual":
+            self._r_win[rows, count % c.window_r] = _outer(resid[mask])
+        else:
+            self._r_win[rows, count % c.window_r] = _outer(innov[mask]) - H @ P_prior[rows] @ H.T
+        count = count + 1
+        self._count[rows] = count
+        nq = np.minimum(count, c.window_q)[:, None, None]
+        nr = np.minimum(count, c.window_r)[:, None, None]
+        q_new = self._q_win[rows].sum(axis=1) / nq
+        r_new = self._r_win[rows].sum(axis=1) / nr
+        if c.r_method == "residual":
+            r_new = r_new + H @ P_post[rows] @ H.T
+        q_new = _floor_cov(q_new, self._q_floor, c.diagonal)
+        if np.isfinite(self._q_ceil).any():
+            q_new = _cap_cov(q_new, self._q_ceil)
+        self.Q[rows] = q_new
+        self.R[rows] = _floor_cov(r_new, np.full(self.m, c.r_floor), c.diagonal)
+
+    def step(self, z: np.ndarray | None) -> float:
+        """Live use (B = 1): predict one clock step, fuse ``z`` (m,) if given; returns log-lik."""
+        if self.batch != 1:
+            raise ValueError("step() is for a single live stream (batch=1); use predict/update")
+        self.predict()
+        if z is None:
+            return float("nan")
+        return float(self.update(np.asarray(z, dtype=float)[None, :])[0])
+
+
+@dataclass(frozen=True)
+class FilterTrace:
+    """What an AKF run leaves behind, on the filter clock.
+
+    ``x`` (B, T, n) posterior mean after each step; ``p_trace`` (B, T) trace of the posterior
+    covariance (the APE integrand, Eq. 10); ``loglik`` (B, T), NaN where no observation.
+    """
+
+    x: np.ndarray
+    p_trace: np.ndarray
+    loglik: np.ndarray
+
+
+def run_akf(
+    obs: np.ndarray,
+    mask: np.ndarray,
+    config: AKFConfig | None = None,
+    **filter_kwargs: np.ndarray,
+) -> FilterTrace:
+    """Filter B executions of observations on the clock: ``obs`` (B, T, m), ``mask`` (B, T)."""
+    obs = np.asarray(obs, dtype=float)
+    mask = np.asarray(mask, dtype=bool)
+    b, steps, _ = obs.shape
+    akf = AdaptiveKalmanFilter(config or AKFConfig(), batch=b, **filter_kwargs)
+    xs = np.empty((b, steps, akf.n))
+    tr = np.empty((b, steps))
+    ll = np.full((b, steps), np.nan)
+    for k in range(steps):
+        akf.predict()
+        if mask[:, k].any():
+            ll[:, k] = akf.update(obs[:, k], mask[:, k])
+        xs[:, k] = akf.x
+        tr[:, k] = np.trace(akf.P, axis1=1, axis2=2)
+    return FilterTrace(x=xs, p_trace=tr, loglik=ll)
+
+
+def _batched(value: np.ndarray | None, shape: tuple[int, ...], default: np.ndarray) -> np.ndarray:
+    arr = default if value is None else np.asarray(value, dtype=float)
+    return np.broadcast_to(arr, shape).copy()
+
+
+def _outer(v: np.ndarray) -> np.ndarray:
+    return v[:, :, None] * v[:, None, :]
+
+
+def _floor_cov(C: np.ndarray, floor: np.ndarray, diagonal: bool) -> np.ndarray:
+    """Keep covariances (B, k, k) positive definite: per-axis floor, diagonal or full."""
+    if diagonal:
+        d = np.maximum(np.diagonal(C, axis1=1, axis2=2), floor)
+        return d[:, :, None] * np.eye(C.shape[1])
+    C = 0.5 * (C + np.swapaxes(C, 1, 2))
+    w, V = np.linalg.eigh(C)
+    w = np.maximum(w, floor.min())
+    out = (V * w[:, None, :]) @ np.swapaxes(V, 1, 2)
+    # The eigen-floor alone would let a single axis fall below its own floor.
+    idx = np.arange(C.shape[1])
+    out[:, idx, idx] = np.maximum(out[:, idx, idx], floor)
+    return out
+
+
+def _cap_cov(C: np.ndarray, cap: np.ndarray) -> np.ndarray:
+    """Scale rows/columns of covariances (B, k, k) so no variance exceeds ``cap`` (k,)."""
+    var = np.diagonal(C, axis1=1, axis2=2)
+    scale = np.sqrt(np.minimum(1.0, cap / np.maximum(var, 1e-300)))
+    return C * scale[:, :, None] * scale[:, None, :]

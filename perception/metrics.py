@@ -1,0 +1,146 @@
+"""Per-execution evaluation metrics (paper Sec. IV-C) and their per-trial aggregates.
+
+For an execution of duration D on the filter clock ``t``:
+
+* **SSE** (Eq. 7): ``(1/D) ∫ ‖x_true(t) - x̂(t)‖² dt`` — ground truth needed. Units (m/s)²
+  mixed with (rad/s)², as in the paper.
+* **APE** (Eq. 10): ``(1/D) ∫ tr P⁺(t) dt`` — the approximate posterior error, no ground truth.
+* **SOL**: the sum of the observations' log-likelihoods under the filter's predicted innovation
+  covariance ``S = H P⁻ Hᵀ + R``.
+* **AOL**: SOL divided by the number of observations (NaN when there are none).
+
+Integrals use the trapezoid rule. When ground truth lives on a coarser clock than the filter
+(motion capture differentiated at 10 Hz), the estimate is taken at each truth time as the last
+filter output at or before it (what the robot would have reported then).
+
+A trial is the set of executions that share one θ; its metrics are the means over executions.
+A trial in which any execution received no observation is *dropped* (Sec. IV-D): its means are
+still reported, but it is flagged and excluded from rankings.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from perception.akf import FilterTrace
+
+METRIC_NAMES: tuple[str, ...] = ("sse", "ape", "sol", "aol", "n_obs")
+
+
+@dataclass(frozen=True)
+class ExecutionMetrics:
+    """Metrics of a set of executions; every field has the same shape (e.g. (B,) or (K, N)).
+
+    ``sse`` is NaN where there was no ground truth; ``aol`` is NaN where ``n_obs == 0``.
+    """
+
+    sse: np.ndarray
+    ape: np.ndarray
+    sol: np.ndarray
+    aol: np.ndarray
+    n_obs: np.ndarray
+
+    def reshape(self, *shape: int) -> ExecutionMetrics:
+        return ExecutionMetrics(*(np.reshape(getattr(self, f), shape) for f in METRIC_NAMES))
+
+    def row(self, i: int) -> dict[str, float]:
+        """Execution ``i`` of a flat (B,) set as plain floats (for JSON and storage)."""
+        return {f: float(getattr(self, f)[i]) for f in METRIC_NAMES}
+
+    @staticmethod
+    def stack(items: list[ExecutionMetrics]) -> ExecutionMetrics:
+        """Concatenate flat (B_i,) sets along the first axis."""
+        return ExecutionMetrics(
+            *(np.concatenate([np.ravel(getattr(m, f)) for m in items]) for f in METRIC_NAMES)
+        )
+
+
+def time_average(t: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Trapezoid integral of ``values`` (..., T) over ``t`` (T,), divided by the duration."""
+    t = np.asarray(t, dtype=float)
+    duration = t[-1] - t[0]
+    if duration <= 0:
+        raise ValueError("need at least two distinct sample times")
+    return np.trapezoid(values, t, axis=-1) / duration
+
+
+def sample_and_hold(t_filter: np.ndarray, x: np.ndarray, t_query: np.ndarray) -> np.ndarray:
+    """Filter output ``x`` (B, T, n) on ``t_filter`` (T,), held to times ``t_query`` (Q,)."""
+    idx = np.searchsorted(t_filter, np.asarray(t_query) + 1e-12, side="right") - 1
+    return x[:, np.clip(idx, 0, len(t_filter) - 1)]
+
+
+def sse(
+    t: np.ndarray,
+    x: np.ndarray,
+    truth: np.ndarray,
+    truth_t: np.ndarray | None = None,
+) -> np.ndarray:
+    """Time-averaged SSE (Eq. 7) of estimates ``x`` (B, T, n) against ``truth`` (B, Q, n).
+
+    ``truth_t`` (Q,) gives the truth's own times when it is not on the filter clock ``t``.
+    """
+    if truth_t is None:
+        err = truth - x
+        return time_average(t, np.sum(err**2, axis=-1))
+    held = sample_and_hold(t, x, truth_t)
+    return time_average(truth_t, np.sum((truth - held) ** 2, axis=-1))
+
+
+def compute_metrics(
+    t: np.ndarray,
+    trace: FilterTrace,
+    truth: np.ndarray | None = None,
+    truth_t: np.ndarray | None = None,
+) -> ExecutionMetrics:
+    """All metrics of B executions from their filter ``trace`` and optional ground truth."""
+    has_obs = np.isfinite(trace.loglik)
+    n_obs = has_obs.sum(axis=1)
+    sol = np.where(has_obs, trace.loglik, 0.0).sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        aol = np.where(n_obs > 0, sol / np.maximum(n_obs, 1), np.nan)
+    ape = time_average(t, trace.p_trace)
+    err = (
+        sse(t, trace.x, truth, truth_t)
+        if truth is not None
+        else np.full(trace.x.shape[0], np.nan)
+    )
+    return ExecutionMetrics(sse=err, ape=ape, sol=sol, aol=aol, n_obs=n_obs)
+
+
+@dataclass(frozen=True)
+class TrialMetrics:
+    """Means over a trial's executions; arrays of shape (K,) for K trials."""
+
+    sse: np.ndarray
+    ape: np.ndarray
+    sol: np.ndarray
+    aol: np.ndarray
+    n_obs: np.ndarray
+    dropped: np.ndarray
+    executions: int
+
+
+def aggregate(per_execution: ExecutionMetrics) -> TrialMetrics:
+    """Trial means of metrics shaped (K, N): K trials of N executions.
+
+    ``dropped[k]`` is True when an execution of trial k received no observation; its AOL mean
+    is then NaN (never an average over the executions that happened to work).
+    """
+    n_obs = np.asarray(per_execution.n_obs)
+    if n_obs.ndim != 2:
+        raise ValueError("aggregate expects metrics shaped (trials, executions)")
+    dropped = (n_obs == 0).any(axis=1)
+    mean = {f: np.mean(getattr(per_execution, f), axis=1) for f in ("sse", "ape", "sol", "n_obs")}
+    aol = np.where(dropped, np.nan, np.mean(np.nan_to_num(per_execution.aol), axis=1))
+    return TrialMetrics(
+        sse=mean["sse"],
+        ape=mean["ape"],
+        sol=mean["sol"],
+        aol=aol,
+        n_obs=mean["n_obs"],
+        dropped=dropped,
+        executions=n_obs.shape[1],
+    )

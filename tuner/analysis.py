@@ -1,0 +1,96 @@
+"""Ranking analyses of Sec. IV-E: Kendall τ-b against mean SSE, its bootstrap, r-partitions.
+
+Every approach is *oriented* so that lower means better, like SSE: APE as is, SOL and AOL
+negated. A τ of +1 then means the approach orders trials exactly as the ground truth does.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+from scipy.stats import kendalltau
+
+from perception.metrics import ExecutionMetrics
+
+APPROACHES: tuple[str, ...] = ("ape", "sol", "aol")
+#: +1 where lower is better, -1 where higher is better (SOL, AOL).
+ORIENTATION: dict[str, float] = {"sse": 1.0, "ape": 1.0, "sol": -1.0, "aol": -1.0}
+
+
+def oriented(name: str, values: np.ndarray) -> np.ndarray:
+    """Values of approach ``name`` turned so that lower is better."""
+    return ORIENTATION[name] * np.asarray(values, dtype=float)
+
+
+def kendall_tau(sse: np.ndarray, scores: np.ndarray) -> float:
+    """τ-b (Eq. 17, SciPy's variant) between trial mean SSE and oriented ``scores`` (K,)."""
+    sse, scores = np.asarray(sse, dtype=float), np.asarray(scores, dtype=float)
+    ok = np.isfinite(sse) & np.isfinite(scores)
+    if ok.sum() < 2:
+        return float("nan")
+    return float(kendalltau(sse[ok], scores[ok], variant="b").statistic)
+
+
+def taus(trial_means: Mapping[str, np.ndarray]) -> dict[str, float]:
+    """τ-b of each approach in :data:`APPROACHES` against ``trial_means['sse']``."""
+    return {a: kendall_tau(trial_means["sse"], oriented(a, trial_means[a])) for a in APPROACHES}
+
+
+def partition_curve(
+    sse: np.ndarray, scores: np.ndarray, rs: Sequence[float]
+) -> np.ndarray:
+    """Mean SSE of the top ``1 - r`` fraction of trials ranked by oriented ``scores`` (Fig. 4).
+
+    At least one trial is always kept; ties keep their input order (stable sort).
+    """
+    sse, scores = np.asarray(sse, dtype=float), np.asarray(scores, dtype=float)
+    order = np.argsort(scores, kind="stable")
+    ranked = sse[order]
+    out = []
+    for r in rs:
+        if not 0.0 <= r < 1.0:
+            raise ValueError(f"partition r must lie in [0, 1), got {r}")
+        keep = max(1, int(round((1.0 - r) * len(ranked))))
+        out.append(float(np.mean(ranked[:keep])))
+    return np.asarray(out)
+
+
+def partitions(trial_means: Mapping[str, np.ndarray], rs: Sequence[float]) -> dict[str, np.ndarray]:
+    """r-partition curves for SSE itself (the ideal) and each approach."""
+    sse = trial_means["sse"]
+    curves = {"sse": partition_curve(sse, sse, rs)}
+    for a in APPROACHES:
+        curves[a] = partition_curve(sse, oriented(a, trial_means[a]), rs)
+    return curves
+
+
+def bootstrap_taus(
+    per_execution: ExecutionMetrics,
+    ns: Sequence[int] = range(1, 10),
+    resamples: int = 100,
+    rng: np.random.Generator | None = None,
+) -> dict[int, dict[str, tuple[float, float]]]:
+    """Fig. 3: mean and std of τ over synthetic datasets of N executions per trial.
+
+    ``per_execution`` holds metrics shaped (K, M) for K kept trials of M executions. Each
+    synthetic dataset draws N executions per trial with replacement; its own mean SSE is the
+    ground-truth ordering it is compared against, as for a real dataset of N executions.
+    Returns ``{N: {approach: (mean, std)}}``.
+    """
+    rng = rng or np.random.default_rng(0)
+    k, m = np.shape(per_execution.sse)
+    fields = {f: np.asarray(getattr(per_execution, f), dtype=float) for f in ("sse", *APPROACHES)}
+    out: dict[int, dict[str, tuple[float, float]]] = {}
+    rows = np.arange(k)[:, None]
+    for n in ns:
+        samples: dict[str, list[float]] = {a: [] for a in APPROACHES}
+        for _ in range(resamples):
+            idx = rng.integers(0, m, size=(k, n))
+            means = {f: v[rows, idx].mean(axis=1) for f, v in fields.items()}
+            for a, tau in taus(means).items():
+                samples[a].append(tau)
+        out[int(n)] = {
+            a: (float(np.nanmean(v)), float(np.nanstd(v))) for a, v in samples.items()
+        }
+    return out

@@ -1,0 +1,101 @@
+"""Perception systems a study or campaign can evaluate: θ in, per-execution metrics out.
+
+A :class:`System` runs N executions for each of K parameter vectors and returns
+:class:`~perception.metrics.ExecutionMetrics` shaped (K, N). Implementations must be
+deterministic given the ``rng`` they are handed, and must accept any θ in [-1, 1]^dim.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from perception.akf import AKFConfig, run_akf
+from perception.metrics import ExecutionMetrics, compute_metrics
+from perception.params import SIM_SPACE, ParamSpace
+from perception.sim import SensorModel, SimRobot
+
+#: ``progress(executions_done, executions_total)``
+Progress = Callable[[int, int], None]
+
+
+class System(ABC):
+    """A perception pipeline plus the robot (or simulator) that feeds it.
+
+    ``name`` is the system kind ('sim', 'vo', 'lo'); ``context`` the sensor model or environment;
+    ``space`` maps θ to physical parameters; ``has_ground_truth`` says whether SSE is measured.
+    """
+
+    name: str
+    context: str
+    space: ParamSpace
+    has_ground_truth: bool = True
+
+    @abstractmethod
+    def run(
+        self,
+        thetas: np.ndarray,
+        executions: int,
+        rng: np.random.Generator,
+        progress: Progress | None = None,
+    ) -> ExecutionMetrics:
+        """Run ``executions`` executions for each row of ``thetas`` (K, dim) -> metrics (K, N)."""
+
+    @property
+    def label(self) -> str:
+        return f"{self.name}/{self.context}"
+
+
+@dataclass
+class SimSystem(System):
+    """The simulated robot of Sec. IV-A, vectorised across all executions of a batch."""
+
+    model: SensorModel = SensorModel.DN
+    akf: AKFConfig = field(default_factory=AKFConfig)
+    robot: SimRobot | None = None
+    #: executions filtered together; bounds memory at about 100 MB per chunk
+    chunk: int = 1400
+
+    name = "sim"
+    space = SIM_SPACE
+    has_ground_truth = True
+
+    def __post_init__(self) -> None:
+        self.model = SensorModel.parse(str(self.model))
+        self.robot = self.robot or SimRobot(model=self.model, dt=self.akf.dt)
+        self.context = str(self.model)
+
+    def run(
+        self,
+        thetas: np.ndarray,
+        executions: int,
+        rng: np.random.Generator,
+        progress: Progress | None = None,
+    ) -> ExecutionMetrics:
+        thetas = np.atleast_2d(np.asarray(thetas, dtype=float))
+        if executions < 1:
+            raise ValueError("executions must be at least 1")
+        flat = np.repeat(thetas, executions, axis=0)
+        parts = []
+        for start in range(0, len(flat), self.chunk):
+            data = self.robot.simulate(flat[start : start + self.chunk], rng)
+            trace = run_akf(data.obs, data.mask, self.akf)
+            parts.append(compute_metrics(data.t, trace, data.truth))
+            if progress is not None:
+                progress(min(start + self.chunk, len(flat)), len(flat))
+        return ExecutionMetrics.stack(parts).reshape(len(thetas), executions)
+
+
+def make_system(system: str, context: str, **options: object) -> System:
+    """Build a system by name: ``sim`` with a model (DN, DNR, DNRC); ``vo`` / ``lo`` with a
+    context (carpet, concrete / clear, clutter)."""
+    if system == "sim":
+        return SimSystem(model=SensorModel.parse(context), **options)  # type: ignore[arg-type]
+    if system in ("vo", "lo"):
+        from tuner.odometry import make_odometry_system
+
+        return make_odometry_system(system, context, **options)
+    raise ValueError(f"unknown system '{system}'; choose one of sim, vo, lo")
