@@ -1,0 +1,130 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from filterpy.kalman import KalmanFilter
+
+from perception.akf import AdaptiveKalmanFilter, AKFConfig, run_akf
+
+
+def _random_problem(rng: np.random.Generator, n: int, m: int, steps: int):
+    F = np.eye(n) + 0.1 * rng.standard_normal((n, n))
+    H = rng.standard_normal((m, n))
+    A = rng.standard_normal((n, n))
+    Q = A @ A.T * 0.01 + 1e-3 * np.eye(n)
+    B = rng.standard_normal((m, m))
+    R = B @ B.T * 0.1 + 1e-2 * np.eye(m)
+    P0 = np.eye(n) * 0.5
+    x0 = rng.standard_normal(n)
+    z = rng.standard_normal((steps, m))
+    mask = rng.random(steps) < 0.7
+    return F, H, Q, R, P0, x0, z, mask
+
+
+@pytest.mark.parametrize("seed", range(5))
+@pytest.mark.parametrize(("n", "m"), [(3, 3), (4, 2), (2, 3)])
+def test_matches_filterpy_without_adaptation(seed: int, n: int, m: int) -> None:
+    rng = np.random.default_rng(seed)
+    F, H, Q, R, P0, x0, z, mask = _random_problem(rng, n, m, 60)
+    kf = KalmanFilter(dim_x=n, dim_z=m)
+    kf.F, kf.H, kf.Q, kf.R, kf.P, kf.x = F, H, Q, R, P0.copy(), x0.copy()
+    akf = AdaptiveKalmanFilter(
+        AKFConfig(adapt=False, max_accel=(1.0,) * n), batch=1, F=F, H=H, x0=x0, P0=P0, Q0=Q, R0=R
+    )
+    for k in range(len(z)):
+        kf.predict()
+        akf.predict()
+        if mask[k]:
+            kf.update(z[k])
+            ll = akf.update(z[k][None, :])[0]
+            assert ll == pytest.approx(kf.log_likelihood, abs=1e-9)
+        np.testing.assert_allclose(akf.x[0], kf.x, atol=1e-9, rtol=0)
+        np.testing.assert_allclose(akf.P[0], kf.P, atol=1e-9, rtol=0)
+
+
+def test_batch_equals_rows_run_alone() -> None:
+    rng = np.random.default_rng(3)
+    obs = rng.standard_normal((4, 200, 3)) * 0.1
+    mask = rng.random((4, 200)) < 0.5
+    batch = run_akf(obs, mask)
+    for b in range(4):
+        single = run_akf(obs[b : b + 1], mask[b : b + 1])
+        np.testing.assert_allclose(single.x[0], batch.x[b], atol=1e-12)
+        np.testing.assert_allclose(single.p_trace[0], batch.p_trace[b], atol=1e-15)
+
+
+def test_live_step_equals_batch_run() -> None:
+    rng = np.random.default_rng(4)
+    obs = rng.standard_normal((1, 100, 3)) * 0.05
+    mask = rng.random((1, 100)) < 0.6
+    trace = run_akf(obs, mask)
+    live = AdaptiveKalmanFilter(AKFConfig(), batch=1)
+    for k in range(100):
+        live.step(obs[0, k] if mask[0, k] else None)
+        np.testing.assert_allclose(live.x[0], trace.x[0, k], atol=1e-12)
+
+
+def test_covariance_grows_monotonically_without_observations() -> None:
+    obs = np.zeros((1, 400, 3))
+    mask = np.zeros((1, 400), dtype=bool)
+    mask[0, :100] = True  # converge first, then the sensor cuts out
+    trace = run_akf(obs, mask)
+    gap = trace.p_trace[0, 100:]
+    assert np.all(np.diff(gap) > 0)
+    # Linear growth by tr(Q) per step: the prediction of a constant-velocity model.
+    q = AKFConfig().q_floor.sum()
+    np.testing.assert_allclose(np.diff(gap), q, rtol=1e-9)
+
+
+def test_covariances_stay_positive_definite_with_perfect_observations() -> None:
+    obs = np.ones((2, 300, 3))  # residuals vanish: R estimates would reach 0 without a floor
+    mask = np.ones((2, 300), dtype=bool)
+    akf = AdaptiveKalmanFilter(AKFConfig(), batch=2)
+    for k in range(300):
+        akf.predict()
+        akf.update(obs[:, k], mask[:, k])
+    for M in (akf.P, akf.Q, akf.R):
+        assert np.all(np.linalg.eigvalsh(M) > 0)
+
+
+def test_full_matrix_mode_stays_positive_definite() -> None:
+    rng = np.random.default_rng(1)
+    obs = rng.standard_normal((3, 300, 3)) * 0.1
+    mask = rng.random((3, 300)) < 0.8
+    akf = AdaptiveKalmanFilter(AKFConfig(diagonal=False, q_ceiling_scale=None), batch=3)
+    for k in range(300):
+        akf.predict()
+        akf.update(obs[:, k], mask[:, k])
+    assert np.all(np.linalg.eigvalsh(akf.R) > 0)
+    assert np.all(np.linalg.eigvalsh(akf.Q) > 0)
+
+
+def test_r_estimate_tracks_the_sensor_noise() -> None:
+    rng = np.random.default_rng(2)
+    sigma = 0.05
+    obs = sigma * rng.standard_normal((50, 600, 3))
+    mask = np.ones((50, 600), dtype=bool)
+    akf = AdaptiveKalmanFilter(AKFConfig(window_r=50), batch=50)
+    for k in range(600):
+        akf.predict()
+        akf.update(obs[:, k])
+    r = np.diagonal(akf.R, axis1=1, axis2=2).mean()
+    assert r == pytest.approx(sigma**2, rel=0.2)
+
+
+def test_q_band_prevents_gain_collapse() -> None:
+    """With a near-perfect sensor, Q stays at the acceleration floor, so the gain stays high."""
+    obs = np.zeros((1, 400, 3)) + 1e-3 * np.random.default_rng(0).standard_normal((1, 400, 3))
+    mask = np.ones((1, 400), dtype=bool)
+    akf = AdaptiveKalmanFilter(AKFConfig(), batch=1)
+    for k in range(400):
+        akf.predict()
+        akf.update(obs[:, k])
+    np.testing.assert_allclose(np.diagonal(akf.Q[0]), AKFConfig().q_floor)
+
+
+def test_rejects_bad_configuration() -> None:
+    with pytest.raises(ValueError, match="windows"):
+        AKFConfig(window_q=0)
+    with pytest.raises(ValueError, match="live stream"):
+        AdaptiveKalmanFilter(AKFConfig(), batch=2).step(np.zeros(3))
