@@ -103,7 +103,6 @@ def test_r_estimate_tracks_the_sensor_noise() -> None:
     rng = np.random.default_rng(2)
     sigma = 0.05
     obs = sigma * rng.standard_normal((50, 600, 3))
-    mask = np.ones((50, 600), dtype=bool)
     akf = AdaptiveKalmanFilter(AKFConfig(window_r=50), batch=50)
     for k in range(600):
         akf.predict()
@@ -115,7 +114,6 @@ def test_r_estimate_tracks_the_sensor_noise() -> None:
 def test_q_band_prevents_gain_collapse() -> None:
     """With a near-perfect sensor, Q stays at the acceleration floor, so the gain stays high."""
     obs = np.zeros((1, 400, 3)) + 1e-3 * np.random.default_rng(0).standard_normal((1, 400, 3))
-    mask = np.ones((1, 400), dtype=bool)
     akf = AdaptiveKalmanFilter(AKFConfig(), batch=1)
     for k in range(400):
         akf.predict()
