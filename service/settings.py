@@ -1,0 +1,114 @@
+"""The service's configuration: one typed object, read from ``APETUNE_*`` environment variables.
+
+Every knob of the server (database, HTTP, Zenoh, leases, limits) lives here so that the API,
+the engine, the Zenoh layer and the CLI agree on one source. Values come from, in order of
+precedence: keyword arguments, environment variables (``APETUNE_DATABASE_URL``, ...), an
+optional ``.env`` file named by ``APETUNE_ENV_FILE``, and the defaults below.
+
+List values (``zenoh_listen``, ``zenoh_connect``) accept JSON (``'["tcp/0.0.0.0:7447"]'``) or a
+comma-separated string (``tcp/a:7447,tcp/b:7447``); an empty string means an empty list.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from functools import lru_cache
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+EndpointList = Annotated[list[str], NoDecode]
+"""A list of Zenoh endpoints; ``NoDecode`` lets our validator accept comma-separated env values."""
+
+
+class Settings(BaseSettings):
+    """APE Tuner server settings (env prefix ``APETUNE_``)."""
+
+    model_config = SettingsConfigDict(
+        env_prefix="APETUNE_",
+        env_file=os.environ.get("APETUNE_ENV_FILE"),
+        extra="ignore",
+        validate_default=True,
+    )
+
+    # -- storage ---------------------------------------------------------------------------
+    database_url: str = Field(
+        default="sqlite:///./data/apetune.db",
+        description="SQLAlchemy URL: sqlite:///path.db or postgresql+psycopg://user@host/db",
+    )
+    sqlite_busy_timeout_ms: int = Field(
+        default=30_000, ge=0, description="SQLite busy_timeout for writers of other processes"
+    )
+
+    # -- HTTP ------------------------------------------------------------------------------
+    # SecretStr keeps the token out of reprs, logs and validation errors that print settings.
+    api_token: SecretStr | None = Field(
+        default=None,
+        description="When set, mutating REST calls need 'Authorization: Bearer <token>'",
+    )
+    http_host: str = "127.0.0.1"
+    http_port: int = Field(default=8000, ge=1, le=65535)
+
+    # -- Zenoh (used by the Zenoh layer; the engine does not read these) ---------------------
+    zenoh_mode: Literal["router", "peer", "client"] = "router"
+    zenoh_listen: EndpointList = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    zenoh_connect: EndpointList = Field(default_factory=list)
+    zenoh_config_file: Path | None = Field(
+        default=None, description="JSON5 Zenoh config merged first (auth, TLS, ...)"
+    )
+    zenoh_key_prefix: str = Field(default="apetune", min_length=1)
+
+    # -- leases and agents -------------------------------------------------------------------
+    lease_seconds: float = Field(
+        default=30.0, gt=0, description="a job not reported within this is handed out again"
+    )
+    agent_backoff_min_seconds: float = Field(default=0.5, gt=0)
+    agent_backoff_max_seconds: float = Field(default=30.0, gt=0)
+
+    # -- engine ----------------------------------------------------------------------------
+    engine_tick_seconds: float = Field(
+        default=0.2, gt=0, le=60, description="period of the engine's background worker"
+    )
+
+    # -- limits on campaign specs ------------------------------------------------------------
+    max_budget: int = Field(default=1000, ge=1)
+    max_executions_per_trial: int = Field(default=100, ge=1)
+    max_parallel_trials: int = Field(default=32, ge=1)
+
+    @field_validator("zenoh_listen", "zenoh_connect", mode="before")
+    @classmethod
+    def _split_endpoints(cls, value: Any) -> Any:
+        if isinstance(value, str):
+            text = value.strip()
+            if not text:
+                return []
+            if text.startswith("["):
+                return json.loads(text)
+            return [part.strip() for part in text.split(",") if part.strip()]
+        return value
+
+    @model_validator(mode="after")
+    def _check_backoff(self) -> Settings:
+        if self.agent_backoff_min_seconds > self.agent_backoff_max_seconds:
+            raise ValueError(
+                "agent_backoff_min_seconds must not exceed agent_backoff_max_seconds "
+                f"({self.agent_backoff_min_seconds} > {self.agent_backoff_max_seconds})"
+            )
+        return self
+
+    @property
+    def is_sqlite(self) -> bool:
+        return self.database_url.startswith("sqlite")
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    """The process-wide settings, read once from the environment.
+
+    Tests and tools that need other values build ``Settings(...)`` directly; call
+    ``get_settings.cache_clear()`` after changing the environment.
+    """
+    return Settings()
