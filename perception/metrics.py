@@ -45,6 +45,10 @@ class ExecutionMetrics:
     def reshape(self, *shape: int) -> ExecutionMetrics:
         return ExecutionMetrics(*(np.reshape(getattr(self, f), shape) for f in METRIC_NAMES))
 
+    def trial(self, k: int) -> ExecutionMetrics:
+        """Trial ``k`` of a (K, N) set, kept two-dimensional: shape (1, N)."""
+        return ExecutionMetrics(*(np.asarray(getattr(self, f))[k : k + 1] for f in METRIC_NAMES))
+
     def row(self, i: int) -> dict[str, float]:
         """Execution ``i`` of a flat (B,) set as plain floats (for JSON and storage)."""
         return {f: float(getattr(self, f)[i]) for f in METRIC_NAMES}

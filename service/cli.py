@@ -1,0 +1,282 @@
+"""The ``apetune`` command line: thin wrappers over tuner/ and service/ (evo/cli style).
+
+Every command turns a bad argument into a one-line ``error: ...`` on stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+app = typer.Typer(
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    no_args_is_help=True,
+    help="APE Tuner: tune perception parameters by their approximate posterior error (APE), "
+    "without ground truth.",
+)
+console = Console(stderr=True)
+
+
+def fail(message: str) -> typer.Exit:
+    """Print a one-line error and return the exit to raise."""
+    console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
+    return typer.Exit(2)
+
+
+@contextmanager
+def user_errors() -> Iterator[None]:
+    """Turn the library's ValueErrors (bad input) into one-line CLI errors."""
+    try:
+        yield
+    except (ValueError, FileNotFoundError, PermissionError) as exc:
+        raise fail(str(exc)) from None
+
+
+@contextmanager
+def progress_bar(description: str, total: int) -> Iterator[Callable[..., None]]:
+    """A rich progress bar; yields ``update(done, total=None, note='')``."""
+    columns = (
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TextColumn("{task.fields[note]}"),
+    )
+    with Progress(*columns, console=console, transient=False) as bar:
+        task = bar.add_task(description, total=total, note="")
+
+        def update(done: int, total: int | None = None, note: str = "") -> None:
+            bar.update(task, completed=done, total=total, note=note)
+
+        yield update
+
+
+def _system(system: str, model: str | None, context: str | None):
+    from tuner.systems import make_system
+
+    if system == "sim":
+        if context and not model:
+            model = context
+        if not model:
+            raise ValueError("--model is required for --system sim (DN, DNR or DNRC)")
+        return make_system("sim", model)
+    if system in ("vo", "lo"):
+        if not context:
+            raise ValueError(f"--context is required for --system {system}")
+        return make_system(system, context)
+    raise ValueError(f"unknown system '{system}'; choose one of sim, vo, lo")
+
+
+def _write_json(path: Path, payload: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(payload, indent=2, default=_json_default) + "\n")
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"cannot serialise {type(value).__name__}")
+
+
+SystemOpt = Annotated[str, typer.Option(help="sim, vo or lo")]
+ModelOpt = Annotated[str | None, typer.Option(help="sim sensor model: DN, DNR or DNRC")]
+ContextOpt = Annotated[
+    str | None, typer.Option(help="vo: carpet|concrete; lo: clear|clutter")
+]
+
+
+@app.command()
+def study(
+    out: Annotated[Path, typer.Option(help="output directory")],
+    system: SystemOpt = "sim",
+    model: ModelOpt = None,
+    context: ContextOpt = None,
+    trials: Annotated[int, typer.Option(help="uniformly drawn trials")] = 100,
+    local_trials: Annotated[int, typer.Option(help="trials within ±0.1 of the best")] = 30,
+    executions: Annotated[int, typer.Option(help="executions per trial")] = 10,
+    seed: int = 0,
+    resamples: Annotated[int, typer.Option(help="bootstrap resamples per N")] = 100,
+) -> None:
+    """Run the paper's protocol (Sec. IV-D) and its analyses (Sec. IV-E)."""
+    from service import figures
+    from tuner.study import run_study, summarize
+
+    with user_errors():
+        if resamples < 1:
+            raise ValueError("--resamples must be at least 1")
+        sys_ = _system(system, model, context)
+        total = trials + local_trials
+        with progress_bar(f"study {sys_.label}", total) as update:
+            result = run_study(
+                sys_, trials, local_trials, executions, seed,
+                progress=lambda d, t: update(d, t, "trials"),
+            )
+        summary = summarize(result, resamples=resamples,
+                            ns=tuple(n for n in range(1, 10) if n <= max(executions, 1)))
+    out.mkdir(parents=True, exist_ok=True)
+    _write_json(out / "summary.json", summary)
+    _write_trials_csv(out / "trials.csv", result)
+    title = f"{sys_.label}, {summary['trials_run']} trials × {executions}"
+    figures.tau_vs_n(summary["bootstrap"], out / "tau_vs_n.png", title)
+    figures.partition(summary["partition"], out / "partition.png", title)
+    _print_study(summary, out)
+
+
+def _write_trials_csv(path: Path, result) -> None:
+    tm = result.trials
+    names = result.system.space.names
+    with path.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["trial", "phase", *[f"theta_{i}" for i in range(result.thetas.shape[1])],
+                    *names, "sse", "ape", "sol", "aol", "n_obs", "dropped"])
+        for k, theta in enumerate(result.thetas):
+            params = result.system.space.to_physical(theta)
+            w.writerow([
+                k, "local" if result.local[k] else "global", *[f"{u:.6f}" for u in theta],
+                *[params[n] for n in names],
+                *[f"{getattr(tm, f)[k]:.6g}" for f in ("sse", "ape", "sol", "aol", "n_obs")],
+                int(tm.dropped[k]),
+            ])
+
+
+def _print_study(summary: dict, out: Path) -> None:
+    table = Table(title=f"{summary['system']}/{summary['context']}: Kendall τ-b vs mean SSE")
+    for col in ("APE", "SOL", "AOL", "trials", "dropped", "seconds"):
+        table.add_column(col, justify="right")
+    tau = summary["kendall_tau"]
+    table.add_row(*(f"{tau[a]:.3f}" for a in ("ape", "sol", "aol")),
+                  str(summary["trials_run"]), str(summary["trials_dropped"]),
+                  f"{summary['seconds']:.1f}")
+    Console().print(table)
+    best = summary["best_trial"]
+    if best:
+        Console().print(f"best trial #{best['index']}: RMS {best['rms']:.4f}, APE "
+                        f"{best['ape']:.4g}, AOL {best['aol']:.3f}, observations "
+                        f"{best['n_obs']:.0f}; params {best['params']}")
+    Console().print(f"wrote {out}/summary.json, trials.csv, tau_vs_n.png, partition.png")
+
+
+@app.command()
+def sweep(
+    json_path: Annotated[Path, typer.Option("--json", help="output JSON file")],
+    system: SystemOpt = "sim",
+    model: ModelOpt = "DN",
+    executions: Annotated[int, typer.Option(help="executions per radius")] = 100,
+    seed: int = 0,
+    plot: Annotated[Path | None, typer.Option(help="PNG (default: next to the JSON)")] = None,
+) -> None:
+    """Sweep θ = r·e1 and show that SSE and APE grow together with r."""
+    from service import figures
+    from tuner.sweep import RADII, radial_sweep
+
+    with user_errors():
+        if system != "sim":
+            raise ValueError("sweep needs --system sim: the optimum θ* = 0 is known only there")
+        sys_ = _system(system, model, None)
+        with progress_bar(f"sweep {sys_.label}", executions * len(RADII)) as update:
+            result = radial_sweep(sys_, RADII, executions, seed, lambda d, t: update(d, t))
+    _write_json(json_path, result)
+    figures.sweep(result, plot or json_path.with_suffix(".png"), sys_.label)
+    table = Table(title=f"{sys_.label} radial sweep ({executions} executions per r)")
+    for col in ("r", "SSE", "APE", "SOL", "AOL", "obs"):
+        table.add_column(col, justify="right")
+    for i, r in enumerate(result["r"]):
+        table.add_row(f"{r:g}", *(f"{result[f][i]:.4g}" for f in ("sse", "ape", "sol", "aol")),
+                      f"{result['n_obs'][i]:.0f}")
+    Console().print(table)
+
+
+@app.command()
+def tune(
+    system: SystemOpt = "sim",
+    model: ModelOpt = None,
+    context: ContextOpt = None,
+    objective: Annotated[str, typer.Option(help="ape, sse, sol or aol")] = "ape",
+    strategy: Annotated[str, typer.Option(help="gp-bo, random or paper")] = "gp-bo",
+    budget: Annotated[int, typer.Option(help="trials")] = 30,
+    executions: Annotated[int, typer.Option(help="executions per trial")] = 10,
+    seed: int = 0,
+    validate: Annotated[int, typer.Option(help="fresh executions to validate the best θ")] = 50,
+    acquisition: Annotated[str | None, typer.Option(help="gp-bo: EI, gp_hedge or LCB")] = None,
+    json_path: Annotated[Path | None, typer.Option("--json", help="write the result here")] = None,
+) -> None:
+    """Tune in-process: a campaign of BUDGET trials, then validate the best θ with SSE."""
+    from tuner import objectives, tuning
+
+    with user_errors():
+        if budget < 1:
+            raise ValueError(f"--budget must be at least 1, got {budget}")
+        if executions < 1:
+            raise ValueError(f"--executions must be at least 1, got {executions}")
+        obj = objectives.parse_objective(objective)
+        sys_ = _system(system, model, context)
+        objectives.require_ground_truth(obj, sys_.has_ground_truth)
+        options = {"acquisition": acquisition} if acquisition else {}
+        start = time.perf_counter()
+        with progress_bar(f"tune {sys_.label} by {obj.value}", budget) as update:
+            campaign = tuning.run_campaign(
+                sys_, obj.value, strategy, budget, executions, seed,
+                progress=lambda d, b, best: update(
+                    d, b, "" if best is None else f"best {obj.value} {best:.4g}"),
+                **options,
+            )
+        best = campaign.best()
+        if best is None:
+            raise ValueError("every trial was dropped: no parameters to recommend")
+        check = None
+        if validate and sys_.has_ground_truth:
+            check = tuning.validate(sys_, best.theta, validate, seed)
+    payload = {
+        "system": sys_.name, "context": sys_.context, "objective": obj.value,
+        "strategy": strategy, "budget": budget, "executions": executions, "seed": seed,
+        "seconds": round(time.perf_counter() - start, 3),
+        "best": {"theta": best.theta.tolist(), "params": sys_.space.to_physical(best.theta),
+                 "objective": best.raw(obj), "metrics": dict(best.metrics)},
+        "validation": check.as_dict() if check else None,
+        "history": [
+            {"trial": i, "theta": r.theta.tolist(), "metrics": dict(r.metrics),
+             "dropped": r.dropped, "objective": r.raw(obj)}
+            for i, r in enumerate(campaign.records)
+        ],
+    }
+    if json_path:
+        _write_json(json_path, payload)
+    out = Console()
+    out.print(f"best θ {np.round(best.theta, 3).tolist()} ({obj.value} = {best.raw(obj):.4g})")
+    out.print(f"params {payload['best']['params']}")
+    if check:
+        lo, hi = check.sse_ci95
+        out.print(f"validation SSE {check.sse_mean:.4g} (95% CI {lo:.4g} .. {hi:.4g}, "
+                  f"{check.executions} executions)")
+
+
+def main() -> None:  # pragma: no cover - console entry point
+    app()
+
+
+try:  # server/agent/report/demo commands live with the service (service/commands.py)
+    from service.commands import register as _register_service_commands
+except ModuleNotFoundError as exc:  # pragma: no cover - only while the service is incomplete
+    if exc.name != "service.commands":
+        raise
+    _register_service_commands = None
+if _register_service_commands is not None:
+    _register_service_commands(app)
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
