@@ -9,13 +9,14 @@ Transport
     Every message is one UTF-8 JSON object carried as a Zenoh payload. Every object has an
     integer ``version`` (:data:`PROTOCOL_VERSION`) and a string ``kind`` naming its model.
     Unknown fields are ignored, so additive changes do not need a new version; a changed or
-    removed field does, and the key expressions carry the major version too (``apetune/v1/...``).
+    removed field does, and the key expressions carry the version too (``apetune/v1/...``,
+    see :class:`KeyExprs`).
 
 Exchanges (all are Zenoh queries, answered by exactly one reply)
     * ``get(JOBS_PULL, JobRequest)`` → ok reply :class:`JobReply`, or err reply :class:`ErrorReply`.
     * ``get(RESULTS_REPORT, ExecutionResult)`` → ok reply :class:`ResultAck`, or err reply
       :class:`ErrorReply`. Reporting is idempotent on ``(trial_id, index)``: retry until acked.
-    * Liveliness token ``agent_key(name)`` declared by each agent while it runs.
+    * Liveliness token ``KeyExprs.agent(name)`` declared by each agent while it runs.
 
 Decoding never raises anything but :class:`ProtocolError`, whose ``code`` is one of
 :data:`ErrorCode` and whose :meth:`ProtocolError.to_reply` is the :class:`ErrorReply` to send.
@@ -26,6 +27,7 @@ from __future__ import annotations
 import json
 import math
 import re
+from dataclasses import dataclass
 from typing import Annotated, Any, Literal, TypeVar
 
 from pydantic import (
@@ -42,23 +44,97 @@ from pydantic import (
 #: Bumped on any incompatible change; also the ``v1`` in every key expression.
 PROTOCOL_VERSION: int = 1
 
-#: Root of every key expression of this protocol version.
-KEY_ROOT = f"apetune/v{PROTOCOL_VERSION}"
-#: Queryable (server): an agent asks for a job. Query payload: JobRequest.
-JOBS_PULL = f"{KEY_ROOT}/jobs/pull"
-#: Queryable (server): an agent reports one execution. Query payload: ExecutionResult.
-RESULTS_REPORT = f"{KEY_ROOT}/results/report"
-#: Liveliness: every running agent holds a token ``apetune/v1/agents/<name>``.
-AGENTS_PREFIX = f"{KEY_ROOT}/agents"
-#: Liveliness subscription matching every agent token.
-AGENTS_ALL = f"{AGENTS_PREFIX}/*"
 
-#: Messages larger than this are refused before parsing (a job or a result is < 4 KiB).
-MAX_MESSAGE_BYTES = 1 << 20
+class ProtocolError(ValueError):
+    """A message that cannot be accepted: ``code`` (an :data:`ErrorCode`) and ``message``."""
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(f"{code}: {message}")
+        self.code = code
+        self.message = message
+
+    def to_reply(self) -> ErrorReply:
+        return error_reply(self.code, self.message)
+
+
+#: Default first chunk of every key expression (``Settings.zenoh_key_prefix``); deployments
+#: sharing one Zenoh network tell themselves apart by choosing another prefix.
+DEFAULT_KEY_PREFIX = "apetune"
+
+#: Key-expression chunks: no wildcards or separators-in-chunk characters, never empty.
+_CHUNK_RE = re.compile(r"^[A-Za-z0-9_.\-]+$")
+
+
+@dataclass(frozen=True)
+class KeyExprs:
+    """The key expressions of one deployment: ``<prefix>/v<PROTOCOL_VERSION>/...``.
+
+    ``jobs_pull``: server queryable, query payload JobRequest. ``results_report``: server
+    queryable, query payload ExecutionResult. ``agents_all``: liveliness subscription of every
+    agent token; :meth:`agent` is one agent's token.
+    """
+
+    prefix: str = DEFAULT_KEY_PREFIX
+
+    def __post_init__(self) -> None:
+        chunks = self.prefix.split("/")
+        if not all(_CHUNK_RE.match(c) for c in chunks):
+            raise ProtocolError(
+                "invalid", f"key prefix {self.prefix!r} must be '/'-separated [A-Za-z0-9_.-] chunks"
+            )
+
+    @property
+    def root(self) -> str:
+        return f"{self.prefix}/v{PROTOCOL_VERSION}"
+
+    @property
+    def jobs_pull(self) -> str:
+        return f"{self.root}/jobs/pull"
+
+    @property
+    def results_report(self) -> str:
+        return f"{self.root}/results/report"
+
+    @property
+    def agents_prefix(self) -> str:
+        return f"{self.root}/agents"
+
+    @property
+    def agents_all(self) -> str:
+        return f"{self.agents_prefix}/*"
+
+    def agent(self, name: str) -> str:
+        """Liveliness key of agent ``name``; raises ProtocolError for a name unusable in a key."""
+        if not isinstance(name, str) or not _AGENT_NAME_RE.match(name):
+            raise ProtocolError(
+                "invalid",
+                f"agent name {name!r} must match {AGENT_NAME_PATTERN} "
+                "(letters, digits, '_', '.', '-')",
+            )
+        return f"{self.agents_prefix}/{name}"
+
+    def agent_name(self, key: str) -> str | None:
+        """The agent name of a liveliness key ``.../agents/<name>``, or None if it is not one."""
+        head = self.agents_prefix + "/"
+        if not key.startswith(head):
+            return None
+        name = key[len(head) :]
+        return name if _AGENT_NAME_RE.match(name) else None
+
 
 #: Agent names become one key-expression chunk, so no '/', '*', '$', '?', '#' or spaces.
 AGENT_NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$"
 _AGENT_NAME_RE = re.compile(AGENT_NAME_PATTERN)
+
+#: The default deployment's keys: ``apetune/v1/jobs/pull``, ``apetune/v1/results/report``,
+#: ``apetune/v1/agents/<name>``.
+KEYS = KeyExprs()
+JOBS_PULL = KEYS.jobs_pull
+RESULTS_REPORT = KEYS.results_report
+AGENTS_ALL = KEYS.agents_all
+
+#: Messages larger than this are refused before parsing (a job or a result is < 4 KiB).
+MAX_MESSAGE_BYTES = 1 << 20
 
 ErrorCode = Literal[
     "malformed",  # not JSON, not an object, missing/ill-typed fields, wrong kind, too large
@@ -82,37 +158,6 @@ RETRYABLE: dict[str, bool] = {
 AgentName = Annotated[str, StringConstraints(pattern=AGENT_NAME_PATTERN)]
 Identifier = Annotated[str, StringConstraints(min_length=1, max_length=128)]
 Name = Annotated[str, StringConstraints(min_length=1, max_length=64)]
-
-
-class ProtocolError(ValueError):
-    """A message that cannot be accepted: ``code`` (an :data:`ErrorCode`) and ``message``."""
-
-    def __init__(self, code: str, message: str) -> None:
-        super().__init__(f"{code}: {message}")
-        self.code = code
-        self.message = message
-
-    def to_reply(self) -> ErrorReply:
-        return error_reply(self.code, self.message)
-
-
-def agent_key(name: str) -> str:
-    """Liveliness key of agent ``name``; raises ProtocolError for a name unusable in a key."""
-    if not isinstance(name, str) or not _AGENT_NAME_RE.match(name):
-        raise ProtocolError(
-            "invalid",
-            f"agent name {name!r} must match {AGENT_NAME_PATTERN} (letters, digits, '_', '.', '-')",
-        )
-    return f"{AGENTS_PREFIX}/{name}"
-
-
-def agent_name_from_key(key: str) -> str | None:
-    """The agent name of a liveliness key ``apetune/v1/agents/<name>``, or None if it is not one."""
-    prefix = AGENTS_PREFIX + "/"
-    if not key.startswith(prefix):
-        return None
-    name = key[len(prefix) :]
-    return name if _AGENT_NAME_RE.match(name) else None
 
 
 class _Message(BaseModel):
@@ -261,10 +306,7 @@ class Metrics(BaseModel):
 
     def as_floats(self) -> dict[str, float]:
         """Plain floats for the tuner and storage: null becomes NaN."""
-        return {
-            k: (float("nan") if v is None else float(v))
-            for k, v in self.model_dump().items()
-        }
+        return {k: (float("nan") if v is None else float(v)) for k, v in self.model_dump().items()}
 
 
 class ExecutionResult(_Message):
@@ -429,4 +471,3 @@ def decode_result_ack(data: bytes | str | None) -> ResultAck:
 
 def decode_error_reply(data: bytes | str | None) -> ErrorReply:
     return decode(data, ErrorReply)
-

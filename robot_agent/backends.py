@@ -1,0 +1,210 @@
+"""What an agent runs: the robot side of one execution, behind one small interface.
+
+A :class:`RobotBackend` says what it can run (:meth:`~RobotBackend.capabilities`) and runs one
+execution of a trial: given the parameters (physical ``params`` and the same point as normalized
+``theta``) and the execution's ``seed``, it drives the robot once, filters its odometry with the
+adaptive Kalman filter and returns that execution's metrics::
+
+    {"sse": float (NaN without ground truth), "ape": float, "sol": float,
+     "aol": float (NaN when n_obs == 0), "n_obs": int}
+
+The agent (``robot_agent.agent``) does everything else: pulling jobs, leases, reporting with
+retries, liveliness. Backends are called from the agent's main thread, one execution at a time.
+
+Plugging in a real robot
+------------------------
+Subclass :class:`RobotBackend`. A ROS 2 robot whose middleware is ``rmw_zenoh`` can be driven
+from the same process (the ROS 2 graph and the tuner then share one Zenoh network, although the
+tuner's keys never collide with ROS's). A typical ``run_execution``:
+
+1. apply ``params`` to the perception node (``rclpy`` parameter service, e.g.
+   ``/vo_node/set_parameters`` with ``grid_dim``, ``lk_window``, ...) and wait until it is active;
+2. start the motion profile (a ``geometry_msgs/Twist`` sequence on ``/cmd_vel``, or a behaviour
+   tree), seeding any randomised part of it with ``seed``;
+3. record the body-velocity observations the pipeline publishes (``nav_msgs/Odometry`` on
+   ``/odom``: ``twist.twist.linear.x/y`` and ``twist.twist.angular.z`` with the header stamps)
+   and, when motion capture is available, its poses (``geometry_msgs/PoseStamped`` from
+   ``/mocap/<robot>/pose``);
+4. put the observations on the filter clock (``tuner.odometry.observations_on_clock``), run
+   ``perception.akf.run_akf`` and score with ``perception.metrics.compute_metrics`` (truth from
+   ``perception.mocap.body_velocity_from_poses``, or None without motion capture: SSE is NaN);
+5. return ``metrics.row(0)`` and drive the robot back to its start pose.
+
+A backend must be safe to call again with the same ``seed`` after a crash (the server re-leases
+unreported executions), and should raise an exception when an execution fails for a reason that
+is not a property of the parameters (robot e-stopped, sensor unplugged): the agent then stops
+and the lease expires, rather than a bogus metric entering the campaign.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import struct
+from abc import ABC, abstractmethod
+from collections import OrderedDict
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from service.protocol import Capabilities
+
+#: The metric keys every backend returns (same as perception.metrics.METRIC_NAMES).
+METRIC_KEYS: tuple[str, ...] = ("sse", "ape", "sol", "aol", "n_obs")
+
+
+class RobotBackend(ABC):
+    """The interface a robot (real or simulated) implements to serve a tuning campaign."""
+
+    @abstractmethod
+    def capabilities(self) -> Capabilities:
+        """Systems, contexts and ground truth this robot offers; constant for its lifetime."""
+
+    @abstractmethod
+    def run_execution(
+        self,
+        params: Mapping[str, float | int],
+        theta: Sequence[float],
+        seed: int,
+        *,
+        system: str,
+        context: str,
+    ) -> dict[str, float]:
+        """Run one execution with these parameters and return its metrics (see module doc).
+
+        ``system``/``context`` are one of the pairs in :meth:`capabilities`. Deterministic in
+        ``seed`` for a simulated robot; a real robot is as repeatable as the world allows.
+        Raises on a failure that is not the parameters' fault.
+        """
+
+    def close(self) -> None:  # noqa: B027 - an optional hook, not part of the contract
+        """Release the robot (called once when the agent stops); does nothing by default."""
+
+
+class SystemBackend(RobotBackend):
+    """Any ``tuner.systems.System`` from ``make_system(system, context)`` as a robot.
+
+    ``ground_truth=False`` hides the SSE (reported as NaN) to act as a robot without motion
+    capture. Systems are built once and reused. Systems that replay a pool of recordings
+    (``tuner.odometry.OdometrySystem``) get, for each execution, the recording drawn from that
+    execution's seed, so two agents given the same seed replay the same drive; the last
+    ``recording_cache`` recordings are kept because campaigns reuse seeds across trials.
+    """
+
+    def __init__(
+        self,
+        system: str,
+        contexts: str | Sequence[str],
+        *,
+        ground_truth: bool = True,
+        recording_cache: int = 32,
+        **options: object,
+    ) -> None:
+        from tuner.systems import make_system
+
+        names = [contexts] if isinstance(contexts, str) else list(contexts)
+        if not names:
+            raise ValueError("SystemBackend needs at least one context")
+        # Built eagerly so a bad system/context fails at agent start-up, not at the first job.
+        self._systems = {c: make_system(system, c, **options) for c in names}
+        # make_system normalises contexts (e.g. 'dnrc' -> 'DNRC'); advertise the canonical name.
+        self._by_context = {s.context: s for s in self._systems.values()}
+        self.system = system
+        self.ground_truth = bool(ground_truth) and all(
+            s.has_ground_truth for s in self._by_context.values()
+        )
+        self._recordings: OrderedDict[tuple[str, int], object] = OrderedDict()
+        self._recording_cache = max(1, int(recording_cache))
+
+    def capabilities(self) -> Capabilities:
+        return Capabilities(
+            systems=[self.system],
+            contexts={self.system: sorted(self._by_context)},
+            has_ground_truth=self.ground_truth,
+        )
+
+    def run_execution(
+        self,
+        params: Mapping[str, float | int],
+        theta: Sequence[float],
+        seed: int,
+        *,
+        system: str,
+        context: str,
+    ) -> dict[str, float]:
+        target = self._by_context.get(context)
+        if system != self.system or target is None:
+            raise ValueError(
+                f"this backend runs {self.system}/{sorted(self._by_context)}, "
+                f"not {system}/{context}"
+            )
+        thetas = target.space.validate_theta(theta)[None, :]
+        rng = np.random.default_rng(int(seed))
+        if hasattr(target, "ensure_recordings"):
+            self._use_recording_of_seed(target, context, int(seed))
+        row = target.run(thetas, 1, rng).reshape(1).row(0)
+        if not self.ground_truth:
+            row["sse"] = math.nan
+        return row
+
+    def _use_recording_of_seed(self, target: object, context: str, seed: int) -> None:
+        key = (context, seed)
+        rec = self._recordings.get(key)
+        if rec is None:
+            target.recordings = None  # type: ignore[attr-defined]
+            rec = target.ensure_recordings(1, np.random.default_rng(seed))[0]  # type: ignore[attr-defined]
+            self._recordings[key] = rec
+            while len(self._recordings) > self._recording_cache:
+                self._recordings.popitem(last=False)
+        else:
+            self._recordings.move_to_end(key)
+        target.recordings = [rec]  # type: ignore[attr-defined]
+
+
+class TrivialBackend(RobotBackend):
+    """FOR THE THROUGHPUT BENCHMARK ONLY: instant, fake but deterministic metrics.
+
+    The metrics are a smooth bowl around θ = 0.3 plus seed-dependent noise; they mean nothing
+    about perception and exist to measure the protocol, the server and the database alone.
+    """
+
+    def __init__(
+        self,
+        systems: Mapping[str, Sequence[str]] | None = None,
+        *,
+        ground_truth: bool = True,
+    ) -> None:
+        self._contexts = {
+            k: list(v) for k, v in (systems or {"sim": ["DN", "DNR", "DNRC"]}).items()
+        }
+        self.ground_truth = bool(ground_truth)
+
+    def capabilities(self) -> Capabilities:
+        return Capabilities(
+            systems=list(self._contexts),
+            contexts=self._contexts,
+            has_ground_truth=self.ground_truth,
+        )
+
+    def run_execution(
+        self,
+        params: Mapping[str, float | int],
+        theta: Sequence[float],
+        seed: int,
+        *,
+        system: str,
+        context: str,
+    ) -> dict[str, float]:
+        digest = hashlib.blake2b(struct.pack("<q", int(seed) & (2**63 - 1)), digest_size=8)
+        noise = int.from_bytes(digest.digest(), "little") / 2.0**64  # uniform [0, 1)
+        bowl = float(sum((float(u) - 0.3) ** 2 for u in theta))
+        ape = 0.01 + bowl + 0.01 * noise
+        n_obs = 100
+        sol = -50.0 * ape
+        return {
+            "sse": 1.5 * ape if self.ground_truth else math.nan,
+            "ape": ape,
+            "sol": sol,
+            "aol": sol / n_obs,
+            "n_obs": n_obs,
+        }

@@ -1,0 +1,397 @@
+"""The server's Zenoh side: job pulls, result reports and agent liveliness, for one Engine.
+
+:class:`Dispatcher` opens one Zenoh session (``zenoh_config``) and declares
+
+* a queryable on ``<prefix>/v1/jobs/pull``: JobRequest → JobReply (``Engine.pull_job``);
+* a queryable on ``<prefix>/v1/results/report``: ExecutionResult → ResultAck
+  (``Engine.report_execution``, idempotent on (trial, index));
+* a liveliness subscriber (with history) on ``<prefix>/v1/agents/*``: PUT → ``agent_seen``,
+  DELETE → ``agent_lost``.
+
+Threading contract: Zenoh invokes the callbacks on its own threads, which must not block, so
+each callback only hands the query to a worker pool; a worker decodes, calls the engine (which
+only touches the database; the tuner runs in the engine's own worker), replies exactly once and
+then drops the query, so the requester never waits for its timeout. Liveliness events go to a
+single-thread executor so that an agent's PUT and DELETE reach the engine in order.
+
+Every failure becomes an ErrorReply (an err reply) and the dispatcher keeps serving: malformed
+payloads and wrong versions (``service.protocol.ProtocolError``), unknown job ids
+(``Engine.UnknownJob``), engine ValueErrors (``invalid``) and anything else (``internal``,
+logged with its traceback).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import re
+import threading
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import zenoh
+
+from service import protocol as wire
+
+if TYPE_CHECKING:
+    from service.engine import Engine
+    from service.settings import Settings
+
+log = logging.getLogger("apetune.dispatch")
+
+# A config file that mentions scouting owns it; otherwise we turn discovery off (see zenoh_config).
+_SCOUTING_RE = re.compile(r"""["']?\bscouting\b["']?\s*:""")
+
+
+def zenoh_config(
+    *,
+    mode: str,
+    listen: Sequence[str] | None = None,
+    connect: Sequence[str] | None = None,
+    config_file: str | Path | None = None,
+) -> zenoh.Config:
+    """A Zenoh config for the tuner: explicit endpoints, no discovery unless configured.
+
+    ``config_file`` (JSON5/JSON/YAML, Zenoh's own format) is loaded first and carries whatever
+    this function does not set: user/password authentication
+    (``transport.auth.usrpwd.{user,password,dictionary_file}``), TLS
+    (``transport.link.tls.*`` with ``tls/host:port`` endpoints), timeouts, ... Then ``mode`` is
+    set, and ``listen``/``connect`` when given and non-empty (an empty list keeps the file's, so
+    a file can hold TLS endpoints; without a file, no listen endpoint means listen nowhere).
+    Multicast and gossip scouting are switched off, because a fleet is configured with explicit
+    endpoints and must not join a neighbour's Zenoh network by accident, unless the file has a
+    ``scouting`` section, which is then used as written.
+    Raises ValueError for an unreadable file or a config Zenoh rejects.
+    """
+    text = ""
+    try:
+        if config_file is not None:
+            path = Path(config_file)
+            text = path.read_text()
+            conf = zenoh.Config.from_file(str(path))
+        else:
+            conf = zenoh.Config()
+        conf.insert_json5("mode", json.dumps(mode))
+        if listen:
+            conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        elif config_file is None:
+            # Zenoh's peer default listens on every interface at a random port: never wanted.
+            conf.insert_json5("listen/endpoints", "[]")
+        if connect:
+            conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        if not _SCOUTING_RE.search(text):
+            conf.insert_json5("scouting/multicast/enabled", "false")
+            conf.insert_json5("scouting/gossip/enabled", "false")
+    except OSError as exc:
+        raise ValueError(f"cannot read Zenoh config file {config_file}: {exc}") from None
+    except zenoh.ZError as exc:
+        raise ValueError(f"invalid Zenoh configuration: {exc}") from None
+    return conf
+
+
+def server_config(settings: Settings) -> zenoh.Config:
+    """The server's Zenoh config from settings (``zenoh_mode``, ``zenoh_listen``, ...)."""
+    mode = settings.zenoh_mode
+    return zenoh_config(
+        mode=mode,
+        # A client cannot listen; it reaches agents through the router it connects to.
+        listen=None if mode == "client" else settings.zenoh_listen,
+        connect=settings.zenoh_connect,
+        config_file=settings.zenoh_config_file,
+    )
+
+
+@dataclass
+class DispatchStats:
+    """Counters for logs and tests (read without a lock: approximate while serving)."""
+
+    pulls: int = 0
+    jobs: int = 0
+    reports: int = 0
+    duplicates: int = 0
+    errors: dict[str, int] = field(default_factory=dict)
+
+    def error(self, code: str) -> None:
+        self.errors[code] = self.errors.get(code, 0) + 1
+
+
+class Dispatcher:
+    """Serve an Engine to Zenoh agents. ``start()`` opens the session, ``close()`` ends it.
+
+    ``workers`` bounds concurrent engine calls; on SQLite the store serialises writers anyway,
+    so more workers only queue. ``retry_after`` is the hint sent with an empty JobReply
+    (default ``settings.agent_backoff_min_seconds``).
+    """
+
+    def __init__(
+        self,
+        engine: Engine,
+        settings: Settings,
+        *,
+        workers: int = 4,
+        retry_after: float | None = None,
+        config: zenoh.Config | None = None,
+    ) -> None:
+        from service import engine as engine_module
+
+        self._engine = engine
+        self._settings = settings
+        self._types = engine_module
+        self.keys = wire.KeyExprs(settings.zenoh_key_prefix)
+        self._config = config
+        self._workers = max(1, int(workers))
+        self._retry_after = float(
+            settings.agent_backoff_min_seconds if retry_after is None else retry_after
+        )
+        self.stats = DispatchStats()
+        self._session: zenoh.Session | None = None
+        self._declared: list[Any] = []
+        self._pool: ThreadPoolExecutor | None = None
+        self._events: ThreadPoolExecutor | None = None
+        self._known: dict[str, Any] = {}  # agent name -> last AgentInfo from its pulls
+        self._lock = threading.Lock()
+        self._closing = False
+
+    # -- lifecycle ------------------------------------------------------------------------
+
+    @property
+    def session(self) -> zenoh.Session:
+        if self._session is None:
+            raise RuntimeError("dispatcher is not started")
+        return self._session
+
+    def start(self) -> None:
+        """Open the session and declare the queryables and the liveliness subscriber.
+
+        Raises ValueError when the session cannot be opened (port taken, bad config).
+        """
+        if self._session is not None:
+            return
+        conf = self._config if self._config is not None else server_config(self._settings)
+        self._pool = ThreadPoolExecutor(self._workers, thread_name_prefix="apetune-dispatch")
+        self._events = ThreadPoolExecutor(1, thread_name_prefix="apetune-liveliness")
+        try:
+            self._session = zenoh.open(conf)
+        except zenoh.ZError as exc:
+            self._shutdown_pools()
+            raise ValueError(f"cannot open the Zenoh session: {exc}") from None
+        self._closing = False
+        s = self._session
+        self._declared = [
+            s.declare_queryable(self.keys.jobs_pull, self._on_pull),
+            s.declare_queryable(self.keys.results_report, self._on_report),
+            s.liveliness().declare_subscriber(
+                self.keys.agents_all, self._on_liveliness, history=True
+            ),
+        ]
+        log.info(
+            "zenoh %s session %s listening on %s, connecting to %s",
+            self._settings.zenoh_mode,
+            s.zid(),
+            self._settings.zenoh_listen,
+            self._settings.zenoh_connect or "nothing",
+        )
+
+    def close(self) -> None:
+        """Stop serving: refuse new queries, finish the ones in flight, close the session.
+
+        Idempotent. Without it the process hangs at exit (Zenoh holds callback threads).
+        """
+        with self._lock:
+            if self._session is None:
+                return
+            self._closing = True
+            session, self._session = self._session, None
+        for entity in self._declared:
+            with contextlib.suppress(zenoh.ZError):  # already gone with a closing session
+                entity.undeclare()
+        self._declared = []
+        # Queries already handed over still get their reply: the session closes afterwards.
+        self._shutdown_pools()
+        session.close()
+        log.info("zenoh session closed")
+
+    def _shutdown_pools(self) -> None:
+        for pool in (self._pool, self._events):
+            if pool is not None:
+                pool.shutdown(wait=True, cancel_futures=False)
+        self._pool = self._events = None
+
+    def __enter__(self) -> Dispatcher:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- Zenoh callbacks (Zenoh threads: hand over, never block) ---------------------------
+
+    def _on_pull(self, query: zenoh.Query) -> None:
+        self._hand_over(query, self._serve_pull)
+
+    def _on_report(self, query: zenoh.Query) -> None:
+        self._hand_over(query, self._serve_report)
+
+    def _hand_over(self, query: zenoh.Query, serve: Callable[[bytes | None], tuple[bool, bytes]]):
+        pool = self._pool
+        if self._closing or pool is None:
+            self._reply(query, False, wire.encode(wire.error_reply("unavailable", "shutting down")))
+            return
+        try:
+            pool.submit(self._answer, query, serve)
+        except RuntimeError:  # the pool shut down between the check and the submit
+            self._reply(query, False, wire.encode(wire.error_reply("unavailable", "shutting down")))
+
+    def _on_liveliness(self, sample: zenoh.Sample) -> None:
+        name = self.keys.agent_name(str(sample.key_expr))
+        events = self._events
+        if name is None or events is None:
+            return
+        alive = sample.kind == zenoh.SampleKind.PUT
+        # RuntimeError: shutting down; the engine's leases then expire on their own.
+        with contextlib.suppress(RuntimeError):
+            events.submit(self._agent_event, name, alive)
+
+    # -- workers ----------------------------------------------------------------------------
+
+    def _answer(self, query: zenoh.Query, serve: Callable[[bytes | None], tuple[bool, bytes]]):
+        """Decode, serve, reply exactly once, drop the query (whatever happens)."""
+        try:
+            payload = query.payload
+            data = bytes(payload) if payload is not None else None
+            ok, body = serve(data)
+        except Exception:  # a bug in serve itself; the agent must still get an answer
+            log.exception("unexpected failure serving %s", query.key_expr)
+            ok, body = False, wire.encode(wire.error_reply("internal", "unexpected server error"))
+        self._reply(query, ok, body)
+
+    @staticmethod
+    def _reply(query: zenoh.Query, ok: bool, body: bytes) -> None:
+        try:
+            if ok:
+                query.reply(query.key_expr, body)
+            else:
+                query.reply_err(body)
+        except zenoh.ZError as exc:  # requester gone or session closing: nothing to answer
+            log.debug("could not reply to %s: %s", query.key_expr, exc)
+        finally:
+            # Dropping finalises the query; a live Query keeps the requester waiting.
+            query.drop()
+
+    def _fail(self, code: str, message: str) -> tuple[bool, bytes]:
+        self.stats.error(code)
+        log.warning("error reply %s: %s", code, message)
+        return False, wire.encode(wire.error_reply(code, message))
+
+    def _serve_pull(self, data: bytes | None) -> tuple[bool, bytes]:
+        self.stats.pulls += 1
+        try:
+            request = wire.decode_job_request(data)
+        except wire.ProtocolError as exc:
+            return self._fail(exc.code, exc.message)
+        caps = request.capabilities
+        agent = self._types.AgentInfo(
+            name=request.agent,
+            systems=list(caps.systems),
+            contexts={k: list(v) for k, v in caps.contexts.items()},
+            has_ground_truth=caps.has_ground_truth,
+        )
+        self._known[request.agent] = agent
+        try:
+            job = self._engine.pull_job(agent)
+        except ValueError as exc:
+            return self._fail("invalid", str(exc))
+        except Exception as exc:
+            log.exception("pull_job failed for %s", request.agent)
+            return self._fail("internal", f"pull_job failed: {type(exc).__name__}: {exc}")
+        if job is None:
+            reply = wire.JobReply(job=None, retry_after=self._retry_after)
+        else:
+            try:
+                reply = wire.JobReply(job=job_to_wire(job), retry_after=0.0)
+            except Exception as exc:  # the engine produced a job the contract cannot carry
+                log.exception("cannot encode job %s", getattr(job, "job_id", "?"))
+                return self._fail("internal", f"cannot encode job: {exc}")
+            self.stats.jobs += 1
+        return True, wire.encode(reply)
+
+    def _serve_report(self, data: bytes | None) -> tuple[bool, bytes]:
+        self.stats.reports += 1
+        try:
+            result = wire.decode_execution_result(data)
+        except wire.ProtocolError as exc:
+            return self._fail(exc.code, exc.message)
+        report = self._types.ExecutionReport(
+            job_id=result.job_id,
+            trial_id=result.trial_id,
+            index=result.index,
+            metrics=result.metrics.as_floats(),
+            agent=result.agent,
+            started_at=result.started_at,
+            finished_at=result.finished_at,
+        )
+        try:
+            ack = self._engine.report_execution(report)
+        except self._types.UnknownJob as exc:
+            return self._fail("unknown_job", str(exc) or f"unknown job {result.job_id}")
+        except ValueError as exc:
+            return self._fail("invalid", str(exc))
+        except Exception as exc:
+            log.exception("report_execution failed for %s/%s", result.trial_id, result.index)
+            return self._fail("internal", f"report_execution failed: {type(exc).__name__}: {exc}")
+        status = ack_status(ack)
+        if status == "duplicate":
+            self.stats.duplicates += 1
+        return True, wire.encode(
+            wire.ResultAck(
+                job_id=result.job_id, trial_id=result.trial_id, index=result.index, status=status
+            )
+        )
+
+    def _agent_event(self, name: str, alive: bool) -> None:
+        try:
+            if alive:
+                info = self._known.get(name) or self._types.AgentInfo(
+                    name=name, systems=[], contexts={}, has_ground_truth=False
+                )
+                self._engine.agent_seen(info)
+            else:
+                self._engine.agent_lost(name)
+            log.info("agent %s %s", name, "joined" if alive else "left")
+        except Exception:
+            log.exception("liveliness event for %s failed", name)
+
+
+def job_to_wire(job: Any) -> wire.Job:
+    """An engine Job as the wire model (ids as strings, lease time as aware UTC)."""
+    expires = job.lease_expires_at
+    if isinstance(expires, (int, float)):
+        expires = datetime.fromtimestamp(float(expires), UTC)
+    elif expires.tzinfo is None:  # naive datetimes from the store are UTC
+        expires = expires.replace(tzinfo=UTC)
+    return wire.Job(
+        job_id=str(job.job_id),
+        campaign_id=str(job.campaign_id),
+        trial_id=str(job.trial_id),
+        system=job.system,
+        context=job.context,
+        theta=[float(u) for u in job.theta],
+        params=dict(job.params),
+        executions=[int(i) for i in job.executions],
+        seeds=[int(s) for s in job.seeds],
+        objective=str(job.objective),
+        lease_expires_at=expires,
+    )
+
+
+def ack_status(ack: Any) -> str:
+    """'recorded' or 'duplicate' from the engine's Ack (a status string or a duplicate flag)."""
+    status = getattr(ack, "status", None)
+    if status in ("recorded", "duplicate"):
+        return status
+    return "duplicate" if getattr(ack, "duplicate", False) else "recorded"
