@@ -142,7 +142,7 @@ def _write_trials_csv(path: Path, result) -> None:
     names = result.system.space.names
     with path.open("w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["trial", "phase", *[f"theta_{i}" for i in range(result.thetas.shape[1])],
+        w.writerow(["trial", "phase", *[f"theta[{i}]" for i in range(result.thetas.shape[1])],
                     *names, "sse", "ape", "sol", "aol", "n_obs", "dropped"])
         for k, theta in enumerate(result.thetas):
             params = result.system.space.to_physical(theta)

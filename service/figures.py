@@ -39,8 +39,10 @@ def partition(curves: Mapping[str, Mapping[str, float]], path: Path, title: str)
     rs = sorted(curves, key=float)
     fig, ax = plt.subplots(figsize=(6, 4))
     for a in ("sse", "ape", "sol", "aol"):
+        # SSE is the ideal curve: drawn last and dashed so approaches that match it show it.
         ax.plot([float(r) for r in rs], [curves[r][a] for r in rs], marker=".",
-                color=COLORS[a], label=LABELS[a], linestyle="--" if a == "sse" else "-")
+                color=COLORS[a], label=LABELS[a], linestyle="--" if a == "sse" else "-",
+                zorder=3 if a == "sse" else 2)
     ax.set(xlabel="partition r (top 1 - r kept)", ylabel="mean SSE", title=title, yscale="log")
     ax.grid(alpha=0.3)
     ax.legend()
