@@ -4,7 +4,7 @@
 set -euo pipefail
 what=${1:?usage: sysdeps.sh libusb|chromium}
 case "$what" in
-  libusb)   pkg=libusb-1.0-0; present() { ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; } ;;
+  libusb)   pkg=libusb-1.0-0; present() { ldconfig -p 2>/dev/null | grep 'libusb-1.0.so.0' >/dev/null; } ;;
   chromium) pkg=chromium;     present() { command -v chromium >/dev/null 2>&1; } ;;
   *) echo "error: unknown system dependency '$what'" >&2; exit 2 ;;
 esac
