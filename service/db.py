@@ -1,0 +1,318 @@
+"""The service's tables (SQLAlchemy 2.x declarative) and database connections.
+
+Tables
+------
+``campaigns``   one row per tuning campaign (spec, status, error).
+``trials``      one row per θ a campaign asked for: seq (1, 2, ... per campaign), θ, physical
+                params, state (queued -> leased -> completed, or cancelled), trial means.
+``executions``  one row per reported execution; UNIQUE(trial_id, exec_index) is what makes a
+                repeated or late report idempotent.
+``agents``      robot agents seen by the server, with their capabilities.
+``leases``      one row per job handed to an agent: which execution indices it covers, until when.
+
+Connections
+-----------
+:class:`Database` wraps an :class:`sqlalchemy.Engine` and hands out sessions through ``read()``
+and ``write()``. Every write runs in one transaction, and:
+
+- **SQLite**: WAL journal (readers never block the writer), ``foreign_keys=ON``,
+  ``busy_timeout``; writes of this process are serialised by one lock per database file, and
+  each write transaction starts with ``BEGIN IMMEDIATE``. The lock means threads of this process
+  never race for SQLite's single writer slot (so never see "database is locked"); IMMEDIATE
+  takes the slot up front, so a transaction that reads then writes cannot be refused halfway
+  by another *process*, it waits up to ``busy_timeout`` at BEGIN instead.
+- **PostgreSQL** (``postgresql+psycopg://``): no process lock; the store relies on row locks
+  (``SELECT ... FOR UPDATE [SKIP LOCKED]``) at READ COMMITTED.
+
+All timestamps are timezone-aware UTC in Python. SQLite stores them as naive UTC text, so SQL
+comparisons of timestamps (lease expiry) stay correct there too.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterator
+from contextlib import AbstractContextManager, contextmanager, nullcontext
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import (
+    JSON,
+    BigInteger,
+    Boolean,
+    DateTime,
+    Dialect,
+    Engine,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    String,
+    Text,
+    UniqueConstraint,
+    create_engine,
+    event,
+    make_url,
+    text,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column
+from sqlalchemy.pool import StaticPool
+from sqlalchemy.types import TypeDecorator
+
+WRITE_OPTION = "apetune_write"
+"""Execution option marking a connection used for a write transaction (SQLite: BEGIN IMMEDIATE)."""
+
+
+def utcnow() -> datetime:
+    """The current time, timezone-aware UTC (the only kind of datetime the service stores)."""
+    return datetime.now(UTC)
+
+
+class UTCDateTime(TypeDecorator[datetime]):
+    """A timestamp that is always timezone-aware UTC in Python, whatever the backend stores."""
+
+    impl = DateTime(timezone=True)
+    cache_ok = True
+
+    def process_bind_param(self, value: datetime | None, dialect: Dialect) -> datetime | None:
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            raise ValueError(f"naive datetime {value!r}; the service only stores aware UTC times")
+        value = value.astimezone(UTC)
+        # SQLite has no time zones: store naive UTC so that text comparisons order correctly.
+        return value.replace(tzinfo=None) if dialect.name == "sqlite" else value
+
+    def process_result_value(self, value: datetime | None, dialect: Dialect) -> datetime | None:
+        if value is None:
+            return None
+        return value.replace(tzinfo=UTC) if value.tzinfo is None else value.astimezone(UTC)
+
+
+class Base(DeclarativeBase):
+    """Declarative base of all service tables."""
+
+
+class CampaignModel(Base):
+    __tablename__ = "campaigns"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(200))
+    system: Mapped[str] = mapped_column(String(8))
+    #: sensor model for ``sim`` (DN, DNR, DNRC), environment for ``vo``/``lo``
+    context: Mapped[str] = mapped_column(String(32))
+    objective: Mapped[str] = mapped_column(String(8))
+    strategy: Mapped[str] = mapped_column(String(16))
+    strategy_options: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    budget: Mapped[int] = mapped_column(Integer)
+    executions_per_trial: Mapped[int] = mapped_column(Integer)
+    parallel_trials: Mapped[int] = mapped_column(Integer)
+    # Seeds go up to 2**32 - 1, beyond a signed 32-bit INTEGER on PostgreSQL.
+    seed: Mapped[int] = mapped_column(BigInteger)
+    #: pending | running | completed | cancelled | failed
+    status: Mapped[str] = mapped_column(String(16), index=True)
+    error: Mapped[str | None] = mapped_column(Text, default=None)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime)
+    updated_at: Mapped[datetime] = mapped_column(UTCDateTime)
+    finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime, default=None)
+
+
+class TrialModel(Base):
+    __tablename__ = "trials"
+    __table_args__ = (
+        UniqueConstraint("campaign_id", "seq", name="uq_trial_campaign_seq"),
+        # take_lease scans queued trials in id order.
+        Index("ix_trials_state_id", "state", "id"),
+        Index("ix_trials_campaign_state", "campaign_id", "state"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    campaign_id: Mapped[int] = mapped_column(ForeignKey("campaigns.id", ondelete="CASCADE"))
+    #: 1, 2, ... in the order the campaign asked for them
+    seq: Mapped[int] = mapped_column(Integer)
+    #: normalised θ in [-1, 1]^dim (model space of the strategy)
+    theta: Mapped[list[float]] = mapped_column(JSON)
+    #: physical parameters ``space_for(system).to_physical(theta)``
+    params: Mapped[dict[str, Any]] = mapped_column(JSON)
+    #: queued | leased | completed | cancelled
+    state: Mapped[str] = mapped_column(String(16))
+    #: trial mean of the campaign's objective (raw units); None until completed or if invalid
+    objective_value: Mapped[float | None] = mapped_column(Float, default=None)
+    # Trial means over executions (None while running, or where a metric is undefined).
+    sse: Mapped[float | None] = mapped_column(Float, default=None)
+    ape: Mapped[float | None] = mapped_column(Float, default=None)
+    sol: Mapped[float | None] = mapped_column(Float, default=None)
+    aol: Mapped[float | None] = mapped_column(Float, default=None)
+    n_obs: Mapped[float | None] = mapped_column(Float, default=None)
+    #: an execution received no observation (Sec. IV-D); excluded from "best"
+    dropped: Mapped[bool] = mapped_column(Boolean, default=False)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime)
+    updated_at: Mapped[datetime] = mapped_column(UTCDateTime)
+    completed_at: Mapped[datetime | None] = mapped_column(UTCDateTime, default=None)
+
+
+class ExecutionModel(Base):
+    __tablename__ = "executions"
+    __table_args__ = (UniqueConstraint("trial_id", "exec_index", name="uq_execution_trial_index"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    trial_id: Mapped[int] = mapped_column(ForeignKey("trials.id", ondelete="CASCADE"))
+    # "index" is an SQL keyword; the column gets a plain name, the attribute keeps the domain one.
+    index: Mapped[int] = mapped_column("exec_index", Integer)
+    sse: Mapped[float | None] = mapped_column(Float, default=None)
+    ape: Mapped[float | None] = mapped_column(Float, default=None)
+    sol: Mapped[float | None] = mapped_column(Float, default=None)
+    aol: Mapped[float | None] = mapped_column(Float, default=None)
+    n_obs: Mapped[int] = mapped_column(Integer)
+    agent: Mapped[str] = mapped_column(String(200))
+    job_id: Mapped[str | None] = mapped_column(String(64), default=None)
+    started_at: Mapped[datetime | None] = mapped_column(UTCDateTime, default=None)
+    finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime, default=None)
+    recorded_at: Mapped[datetime] = mapped_column(UTCDateTime)
+
+
+class AgentModel(Base):
+    __tablename__ = "agents"
+
+    name: Mapped[str] = mapped_column(String(200), primary_key=True)
+    #: ``{"systems": [...], "contexts": {system: [...]}}``
+    capabilities: Mapped[dict[str, Any]] = mapped_column(JSON)
+    has_ground_truth: Mapped[bool] = mapped_column(Boolean, default=False)
+    online: Mapped[bool] = mapped_column(Boolean, default=True)
+    first_seen: Mapped[datetime] = mapped_column(UTCDateTime)
+    last_seen: Mapped[datetime] = mapped_column(UTCDateTime)
+
+
+class LeaseModel(Base):
+    __tablename__ = "leases"
+    __table_args__ = (
+        Index("ix_leases_active_expires", "active", "expires_at"),
+        Index("ix_leases_trial", "trial_id"),
+        Index("ix_leases_agent_active", "agent", "active"),
+    )
+
+    #: the job id handed to the agent (uuid4 hex)
+    id: Mapped[str] = mapped_column(String(64), primary_key=True)
+    trial_id: Mapped[int] = mapped_column(ForeignKey("trials.id", ondelete="CASCADE"))
+    agent: Mapped[str] = mapped_column(String(200))
+    #: execution indices this job covers (those missing when it was leased)
+    executions: Mapped[list[int]] = mapped_column(JSON)
+    expires_at: Mapped[datetime] = mapped_column(UTCDateTime)
+    active: Mapped[bool] = mapped_column(Boolean, default=True)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime)
+    ended_at: Mapped[datetime | None] = mapped_column(UTCDateTime, default=None)
+    #: done | completed | expired | released | cancelled
+    end_reason: Mapped[str | None] = mapped_column(String(16), default=None)
+
+
+# One lock per SQLite database *file*: two Database objects on one file (an old and a new
+# engine during a restart, a benchmark next to a server) must still take turns.
+_SQLITE_LOCKS: dict[str, threading.RLock] = {}
+_SQLITE_LOCKS_GUARD = threading.Lock()
+
+
+def _sqlite_lock(key: str) -> threading.RLock:
+    with _SQLITE_LOCKS_GUARD:
+        return _SQLITE_LOCKS.setdefault(key, threading.RLock())
+
+
+class Database:
+    """Connections to one database, with the session discipline described in the module doc.
+
+    ``read()`` yields a session inside a transaction that is rolled back at the end (reads only).
+    ``write()`` yields a session inside a transaction that commits when the block exits normally
+    and rolls back on an exception. Objects stay usable after commit (``expire_on_commit=False``)
+    but callers should copy what they need before the block ends.
+    """
+
+    def __init__(self, url: str, *, busy_timeout_ms: int = 30_000, echo: bool = False) -> None:
+        self.url = make_url(url)
+        self.dialect = self.url.get_backend_name()
+        if self.dialect not in ("sqlite", "postgresql"):
+            raise ValueError(
+                f"unsupported database URL {url!r}; use sqlite:///path.db or "
+                "postgresql+psycopg://user@host:port/dbname"
+            )
+        if self.dialect == "postgresql" and self.url.get_driver_name() != "psycopg":
+            raise ValueError(
+                f"PostgreSQL needs the psycopg 3 driver (postgresql+psycopg://), got {url!r}"
+            )
+        self.is_sqlite = self.dialect == "sqlite"
+        database = self.url.database or ""
+        self.is_memory = self.is_sqlite and database in ("", ":memory:")
+        kwargs: dict[str, Any] = {"echo": echo}
+        if self.is_sqlite:
+            # The pool hands a connection to one thread at a time, so sharing across threads is
+            # safe; an in-memory database only exists on one connection, hence StaticPool.
+            kwargs["connect_args"] = {"check_same_thread": False}
+            if self.is_memory:
+                kwargs["poolclass"] = StaticPool
+            else:
+                Path(database).expanduser().resolve().parent.mkdir(parents=True, exist_ok=True)
+        else:
+            kwargs.update(pool_pre_ping=True, pool_size=10, max_overflow=20)
+        self.engine: Engine = create_engine(self.url, **kwargs)
+        if self.is_sqlite:
+            _configure_sqlite(self.engine, busy_timeout_ms, wal=not self.is_memory)
+            key = ":memory:" + str(id(self)) if self.is_memory else str(Path(database).resolve())
+            self._lock: AbstractContextManager[Any] = _sqlite_lock(key)
+        else:
+            self._lock = nullcontext()
+        self._write_engine = self.engine.execution_options(**{WRITE_OPTION: True})
+
+    def create_schema(self) -> None:
+        """Create missing tables and indexes (idempotent)."""
+        with self._lock:
+            Base.metadata.create_all(self.engine)
+
+    @contextmanager
+    def read(self) -> Iterator[Session]:
+        # One in-memory SQLite connection cannot serve two threads at once: serialise reads too.
+        guard = self._lock if self.is_memory else nullcontext()
+        # The session begins a transaction at its first query; closing it rolls that back.
+        with guard, Session(self.engine, expire_on_commit=False) as session:
+            yield session
+
+    @contextmanager
+    def write(self) -> Iterator[Session]:
+        with (
+            self._lock,
+            Session(self._write_engine, expire_on_commit=False) as session,
+            session.begin(),
+        ):
+            yield session
+
+    def ping(self) -> None:
+        """Raise if the database cannot answer ``SELECT 1``."""
+        with self.engine.connect() as conn:
+            conn.execute(text("SELECT 1"))
+
+    def dispose(self) -> None:
+        """Close pooled connections."""
+        self.engine.dispose()
+
+
+def _configure_sqlite(engine: Engine, busy_timeout_ms: int, *, wal: bool) -> None:
+    @event.listens_for(engine, "connect")
+    def _on_connect(dbapi_conn: Any, _record: Any) -> None:
+        # Turn off pysqlite's own implicit (always DEFERRED) BEGIN; the "begin" hook below
+        # issues BEGIN itself so that write transactions can be IMMEDIATE.
+        dbapi_conn.isolation_level = None
+        cur = dbapi_conn.cursor()
+        try:
+            cur.execute(f"PRAGMA busy_timeout = {int(busy_timeout_ms)}")
+            cur.execute("PRAGMA foreign_keys = ON")
+            if wal:
+                cur.execute("PRAGMA journal_mode = WAL")
+                # Saves an fsync per commit (one per reported execution). With WAL this stays
+                # consistent; only a power loss can drop the last commits, and a lost execution
+                # is simply missing again, so its trial is re-leased and re-run.
+                cur.execute("PRAGMA synchronous = NORMAL")
+        finally:
+            cur.close()
+
+    @event.listens_for(engine, "begin")
+    def _on_begin(conn: Any) -> None:
+        mode = "IMMEDIATE" if conn.get_execution_options().get(WRITE_OPTION) else "DEFERRED"
+        conn.exec_driver_sql(f"BEGIN {mode}")

@@ -1,0 +1,636 @@
+"""The service's brain: campaigns in, jobs out, reports in, tuner fed.
+
+:class:`Engine` sits between the transports (REST in ``service.api``, Zenoh in the Zenoh layer)
+and the :class:`~service.store.Store`. It holds no campaign state of its own: every decision is
+taken from what the store says, so a new Engine on the same database resumes every campaign.
+
+Threads
+-------
+Transports call ``pull_job``, ``report_execution``, ``agent_seen``, ``agent_lost``,
+``create_campaign`` and ``cancel_campaign`` from any thread (Zenoh callbacks, the HTTP thread
+pool). These only do short store transactions. The expensive part, the strategy's ``ask``
+(scikit-optimize, ~0.3 s), runs **only** on the engine's worker thread (``start()``), never on
+the caller's thread: a Zenoh callback or the asyncio loop must not stall for a GP fit.
+
+Worker
+------
+Every ``settings.engine_tick_seconds`` (and at once when a trial completes or a campaign is
+created) the worker:
+
+1. expires leases whose agents went quiet (their trials go back to the queue, with only the
+   missing executions to run again);
+2. for each pending/running campaign: marks it completed when ``budget`` trials are complete;
+   otherwise tops it up to ``parallel_trials`` trials in flight by rebuilding
+   ``tuner.campaign.Campaign.from_rows`` from the store (completed trials in completion order as
+   rows, queued/leased trials as pending), asking it for θ and queueing those trials. If the
+   tuner raises, the campaign is marked ``failed`` with the error; store errors (database
+   briefly unreachable) are logged and retried at the next tick.
+
+Jobs and seeds
+--------------
+A job is a lease: one trial, the execution indices it still misses, and one seed per index,
+``job_seed(campaign seed, trial seq, index)``: the same execution always gets the same seed,
+whichever agent runs it and however often it is re-leased.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import unicodedata
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
+
+from perception.params import space_for
+from perception.sim import SensorModel
+from service.db import utcnow
+from service.settings import Settings, get_settings
+from service.store import (
+    ACTIVE_STATUSES,
+    WILDCARD,
+    AgentRow,
+    CampaignRow,
+    Capabilities,
+    Conflict,
+    ExecutionRow,
+    InvalidReport,
+    Lease,
+    NewCampaign,
+    NotFound,
+    RecordResult,
+    Store,
+    TrialCounts,
+    TrialRow,
+    UnknownJob,
+)
+from tuner import objectives
+from tuner.campaign import Campaign
+from tuner.strategies.base import STRATEGY_NAMES, child_seed
+
+__all__ = [
+    "SYSTEM_CONTEXTS",
+    "Ack",
+    "AgentInfo",
+    "BestTrial",
+    "CampaignSpec",
+    "CampaignView",
+    "Conflict",
+    "Engine",
+    "ExecutionReport",
+    "InvalidReport",
+    "Job",
+    "NotFound",
+    "Progress",
+    "SpecError",
+    "UnknownJob",
+    "job_seed",
+]
+
+log = logging.getLogger(__name__)
+
+SYSTEM_CONTEXTS: dict[str, tuple[str, ...]] = {
+    "sim": tuple(m.value for m in SensorModel),
+    # Kept in sync with perception.vo.textures.CONTEXTS and perception.lo.rooms.CONTEXTS (a test
+    # checks); not imported because those modules pull in OpenCV, which the server never needs.
+    "vo": ("carpet", "concrete"),
+    "lo": ("clear", "clutter"),
+}
+"""Contexts per system: the sensor model for ``sim``, the environment for ``vo`` / ``lo``."""
+
+_JOB_SEED_KEY = 0x4A4F42  # "JOB": keeps job seeds apart from the strategies' own streams
+MAX_SEED = 2**32 - 1
+MAX_NAME = 200
+
+
+def job_seed(campaign_seed: int, trial_seq: int, index: int) -> int:
+    """The 32-bit seed of execution ``index`` of trial ``trial_seq`` of a campaign."""
+    return child_seed(int(campaign_seed), _JOB_SEED_KEY, int(trial_seq), int(index))
+
+
+def normalise_context(system: str, context: str) -> str:
+    """Canonical spelling of a context (``dnr`` -> ``DNR``, ``Carpet`` -> ``carpet``).
+
+    ValueError naming the choices when the system or context is unknown.
+    """
+    if system not in SYSTEM_CONTEXTS:
+        raise ValueError(f"unknown system {system!r}; choose one of {', '.join(SYSTEM_CONTEXTS)}")
+    if system == "sim":
+        return SensorModel.parse(context.strip()).value
+    key = context.strip().lower()
+    if key not in SYSTEM_CONTEXTS[system]:
+        raise ValueError(
+            f"unknown {system} context {context!r}; choose one of "
+            f"{', '.join(SYSTEM_CONTEXTS[system])}"
+        )
+    return key
+
+
+def _check_text(value: str, what: str) -> str:
+    # PostgreSQL refuses NUL in text, and control characters in names only cause trouble in
+    # logs and key expressions: reject them up front instead of failing in the database.
+    if any(unicodedata.category(ch) in ("Cc", "Cs") for ch in value):
+        raise ValueError(f"{what} must not contain control characters")
+    return value
+
+
+# -- transport-facing messages --------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class AgentInfo:
+    """An agent's self-description.
+
+    ``contexts[system]`` lists the contexts the agent can run for ``system``; a system that is
+    in ``systems`` but has no (or an empty) entry accepts every context, as does ``"*"``.
+    ``has_ground_truth`` says whether the agent measures SSE (needed by ``sse`` campaigns).
+    """
+
+    name: str
+    systems: list[str]
+    contexts: dict[str, list[str]] = field(default_factory=dict)
+    has_ground_truth: bool = False
+
+
+@dataclass(frozen=True)
+class Job:
+    """Work for one agent: run ``executions`` of ``theta`` (one ``seeds[i]`` per index).
+
+    ``params`` are the physical parameters of ``theta``; ``context`` is the sensor model for
+    ``sim``. Report each execution before ``lease_expires_at`` (each report extends it).
+    """
+
+    job_id: str
+    campaign_id: int
+    trial_id: int
+    system: str
+    context: str
+    theta: list[float]
+    params: dict[str, Any]
+    executions: list[int]
+    seeds: list[int]
+    objective: str
+    lease_expires_at: datetime
+
+
+@dataclass(frozen=True)
+class ExecutionReport:
+    """Metrics of one execution: ``metrics`` has ape, sol, aol, n_obs and (with ground truth)
+    sse; NaN marks an undefined value. Naive timestamps are taken as UTC."""
+
+    job_id: str
+    trial_id: int
+    index: int
+    metrics: dict[str, float]
+    agent: str
+    started_at: datetime | None = None
+    finished_at: datetime | None = None
+
+
+@dataclass(frozen=True)
+class Ack:
+    """Answer to a report: ``recorded`` the first time, ``duplicate`` for any repeat."""
+
+    job_id: str
+    trial_id: int
+    index: int
+    status: RecordResult
+
+
+# -- campaign specs and views ---------------------------------------------------------------
+
+
+class SpecError(ValueError):
+    """A campaign spec that is well-formed but not acceptable; ``field`` names the culprit."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(f"{field}: {message}")
+        self.field = field
+        self.message = message
+
+
+Count = Annotated[int, Field(strict=True, ge=1)]
+
+
+class CampaignSpec(BaseModel):
+    """A request for a campaign (the body of ``POST /api/campaigns``).
+
+    Shape and ranges are checked here; what depends on the server (limits from the settings,
+    contexts per system, ground-truth agents) is checked by :meth:`Engine.create_campaign`.
+    """
+
+    model_config = ConfigDict(extra="forbid", str_strip_whitespace=True)
+
+    name: str = Field(min_length=1, max_length=MAX_NAME, description="a label for people")
+    system: Literal["sim", "vo", "lo"] = Field(description="perception system to tune")
+    model: str | None = Field(
+        default=None, max_length=32, description="sim only: sensor model DN, DNR or DNRC"
+    )
+    context: str | None = Field(
+        default=None, max_length=32,
+        description="vo: carpet or concrete; lo: clear or clutter",
+    )
+    objective: Literal["ape", "sse", "sol", "aol"] = Field(
+        description="ape, sol, aol are ground-truth free; sse needs an agent with ground truth"
+    )
+    strategy: Literal["gp-bo", "random", "paper"] = "gp-bo"
+    budget: Count = Field(default=30, description="trials to complete")
+    executions_per_trial: Count = Field(default=5, description="executions averaged per trial")
+    parallel_trials: Count = Field(default=1, description="trials in flight at once")
+    seed: int = Field(default=0, strict=True, ge=0, le=MAX_SEED)
+
+    @field_validator("system", "objective", "strategy", mode="before")
+    @classmethod
+    def _lower(cls, value: Any) -> Any:
+        return value.strip().lower() if isinstance(value, str) else value
+
+    @field_validator("name", "model", "context")
+    @classmethod
+    def _printable(cls, value: str | None, info: ValidationInfo) -> str | None:
+        return None if value is None else _check_text(value, str(info.field_name))
+
+
+@dataclass(frozen=True)
+class Progress:
+    trials_completed: int
+    trials_dropped: int
+    trials_queued: int
+    trials_leased: int
+    budget: int
+    executions_recorded: int
+    executions_total: int
+
+    @property
+    def fraction(self) -> float:
+        return min(1.0, self.trials_completed / self.budget) if self.budget else 1.0
+
+
+@dataclass(frozen=True)
+class BestTrial:
+    trial_id: int
+    seq: int
+    theta: list[float]
+    params: dict[str, Any]
+    objective: str
+    value: float
+    metrics: dict[str, float | None]
+
+
+@dataclass(frozen=True)
+class CampaignView:
+    """A campaign with its progress and (detail views only) its best trial so far."""
+
+    campaign: CampaignRow
+    progress: Progress
+    best: BestTrial | None = None
+
+
+# -- the engine -----------------------------------------------------------------------------
+
+
+class Engine:
+    """Campaign orchestration over a :class:`Store` (module docstring).
+
+    ``clock`` returns aware UTC datetimes; tests pass a fake one to move time.
+    """
+
+    def __init__(
+        self,
+        store: Store,
+        settings: Settings | None = None,
+        *,
+        clock: Callable[[], datetime] = utcnow,
+    ) -> None:
+        self.store = store
+        self.settings = settings or get_settings()
+        self._clock = clock
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    # -- worker lifecycle -------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Start the background worker (idempotent)."""
+        if self._thread is not None and self._thread.is_alive():
+            return
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="apetune-engine", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout: float = 10.0) -> None:
+        """Stop the worker and wait up to ``timeout`` s for it (an ask in progress finishes)."""
+        self._stop.set()
+        self._wake.set()
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            thread.join(timeout)
+            if thread.is_alive():
+                log.warning("engine worker did not stop within %.1f s", timeout)
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def wake(self) -> None:
+        """Make the worker run its next step now instead of at the next tick."""
+        self._wake.set()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self.step()
+            except Exception:
+                # The database may be briefly unreachable; the next tick tries again.
+                log.exception("engine step failed")
+            self._wake.wait(self.settings.engine_tick_seconds)
+            self._wake.clear()
+
+    def step(self) -> None:
+        """One worker iteration: expire leases, complete or top up every active campaign.
+
+        Runs the tuner; call it from the worker (``start()``) or, in tests and tools, from a
+        thread that may block for a while. Never from a Zenoh callback or the event loop.
+        """
+        self.store.expire_leases(self._clock())
+        campaigns = self.store.list_campaigns(ACTIVE_STATUSES)
+        if not campaigns:
+            return
+        counts = self.store.trial_counts([c.id for c in campaigns])
+        for campaign in campaigns:
+            if self._stop.is_set():
+                break
+            try:
+                self._advance(campaign, counts.get(campaign.id, TrialCounts()))
+            except Exception:
+                log.exception("could not advance campaign %s", campaign.id)
+
+    def _advance(self, c: CampaignRow, n: TrialCounts) -> None:
+        if n.completed >= c.budget:
+            if self.store.set_campaign_status(
+                c.id, "completed", expect=ACTIVE_STATUSES, now=self._clock()
+            ):
+                log.info("campaign %s completed (%d trials)", c.id, n.completed)
+            return
+        room = min(c.parallel_trials - n.in_flight, c.budget - n.completed - n.in_flight)
+        if room <= 0:
+            return
+        done = self.store.list_trials(c.id, states=("completed",), order="completion")
+        in_flight = self.store.list_trials(c.id, states=("queued", "leased"))
+        try:
+            proposals = self._ask(c, done, in_flight, room)
+        except Exception as exc:
+            # A tuner error is not transient: rebuilding from the same rows fails the same way.
+            log.exception("tuner failed for campaign %s", c.id)
+            self.store.set_campaign_status(
+                c.id, "failed", error=f"{type(exc).__name__}: {exc}", expect=ACTIVE_STATUSES,
+                now=self._clock(),
+            )
+            return
+        added = self.store.add_trials(c.id, proposals, now=self._clock())
+        log.debug("campaign %s: queued trials %s", c.id, [t.seq for t in added])
+
+    def _ask(
+        self, c: CampaignRow, done: list[TrialRow], in_flight: list[TrialRow], n: int
+    ) -> list[tuple[list[float], dict[str, Any]]]:
+        space = space_for(c.system)
+        tuner = Campaign.from_rows(
+            c.objective, c.strategy, c.seed, c.budget,
+            rows=[(t.theta, t.metrics, t.dropped) for t in done],
+            pending=[t.theta for t in in_flight],
+            **c.strategy_options,
+        )
+        if tuner.dim != space.dim:
+            raise ValueError(f"strategy dimension {tuner.dim} != {c.system} space {space.dim}")
+        thetas = tuner.ask(n)
+        return [([float(x) for x in theta], space.to_physical(theta)) for theta in thetas]
+
+    # -- agents and jobs (any thread) -------------------------------------------------------
+
+    def capabilities(self, agent: AgentInfo) -> Capabilities:
+        """Validated, canonical capabilities of ``agent`` (ValueError if malformed)."""
+        name = agent.name
+        if not isinstance(name, str) or not name or len(name) > MAX_NAME:
+            raise ValueError(f"agent name must be 1..{MAX_NAME} characters, got {name!r}")
+        _check_text(name, "agent name")
+        systems = tuple(dict.fromkeys(str(s).strip().lower() for s in agent.systems))
+        contexts: dict[str, tuple[str, ...]] = {}
+        for system in systems:
+            given = [str(c) for c in (agent.contexts or {}).get(system, ()) or ()]
+            if not given or WILDCARD in given:
+                contexts[system] = (WILDCARD,)
+                continue
+            canon = []
+            for ctx in given:
+                try:
+                    canon.append(normalise_context(system, ctx))
+                except ValueError:
+                    # A context this server does not know (a newer agent): no campaign can ask
+                    # for it, so keeping it verbatim is harmless.
+                    canon.append(ctx)
+            contexts[system] = tuple(dict.fromkeys(canon))
+        return Capabilities(systems, contexts, bool(agent.has_ground_truth))
+
+    def agent_seen(self, info: AgentInfo) -> AgentRow:
+        """Register or refresh an agent (online, last seen now)."""
+        return self.store.upsert_agent(info.name, self.capabilities(info), now=self._clock())
+
+    def agent_lost(self, name: str) -> int:
+        """The agent is gone: mark it offline and re-queue its jobs. Returns leases released.
+
+        Work it already reported stays; reports it still sends later are accepted if their
+        executions are still missing.
+        """
+        now = self._clock()
+        released = self.store.release_agent(name, now=now)
+        self.store.set_agent_offline(name, now=now)
+        if released:
+            log.info("agent %s lost; %d job(s) re-queued", name, released)
+        return released
+
+    def pull_job(self, agent: AgentInfo) -> Job | None:
+        """Lease the next job ``agent`` can run, or None. Also refreshes the agent's record.
+
+        Only store transactions: safe to call from a Zenoh callback.
+        """
+        caps = self.capabilities(agent)
+        now = self._clock()
+        self.store.upsert_agent(agent.name, caps, now=now)
+        lease = self.store.take_lease(
+            agent.name, caps, lease_seconds=self.settings.lease_seconds, now=now
+        )
+        return None if lease is None else self._job(lease)
+
+    @staticmethod
+    def _job(lease: Lease) -> Job:
+        c, t = lease.campaign, lease.trial
+        return Job(
+            job_id=lease.job_id, campaign_id=c.id, trial_id=t.id, system=c.system,
+            context=c.context, theta=list(t.theta), params=dict(t.params),
+            executions=list(lease.executions),
+            seeds=[job_seed(c.seed, t.seq, i) for i in lease.executions],
+            objective=c.objective, lease_expires_at=lease.expires_at,
+        )
+
+    def get_job(self, job_id: str) -> Job:
+        """The job of ``job_id`` as it was handed out (UnknownJob if never)."""
+        return self._job(self.store.get_lease(job_id))
+
+    def report_execution(self, report: ExecutionReport) -> Ack:
+        """Record one execution; idempotent (see ``Store.record_execution``).
+
+        Raises UnknownJob for a job id never handed out, InvalidReport for a malformed report
+        or one that does not belong to its job. A report after the lease expired is accepted
+        while its execution is still missing, else acknowledged as ``duplicate``.
+        """
+        index = report.index
+        if isinstance(index, bool) or not isinstance(index, int):
+            raise InvalidReport(f"index must be an integer, got {index!r}")
+        if not isinstance(report.metrics, Mapping):
+            raise InvalidReport("metrics must be a mapping of metric name to number")
+        for key in ("ape", "sol", "aol", "n_obs"):
+            if key not in report.metrics:
+                raise InvalidReport(f"metrics lack {key!r}")
+        status = self.store.record_execution(
+            report.job_id, report.trial_id, index, report.metrics, report.agent,
+            _aware(report.started_at), _aware(report.finished_at),
+            now=self._clock(), extend_lease_seconds=self.settings.lease_seconds,
+        )
+        if status == "recorded":
+            self.wake()  # the trial may have completed: let the worker refill now
+        return Ack(report.job_id, report.trial_id, index, status)
+
+    # -- campaigns (any thread) -------------------------------------------------------------
+
+    def validate_spec(self, spec: CampaignSpec) -> NewCampaign:
+        """The store record for ``spec``, or SpecError naming the offending field."""
+        s = self.settings
+        if spec.system == "sim":
+            if spec.model is not None and spec.context is not None and spec.model != spec.context:
+                raise SpecError("context", "sim takes its sensor model in 'model'; omit 'context'")
+            raw, where = spec.model or spec.context, "model"
+            if raw is None:
+                raise SpecError("model", "sim campaigns need a sensor model: DN, DNR or DNRC")
+        else:
+            if spec.model is not None:
+                raise SpecError("model", f"'model' applies to sim only; {spec.system} takes "
+                                "'context'")
+            raw, where = spec.context, "context"
+            if raw is None:
+                raise SpecError("context", f"{spec.system} campaigns need a context: "
+                                f"{', '.join(SYSTEM_CONTEXTS[spec.system])}")
+        try:
+            context = normalise_context(spec.system, raw)
+        except ValueError as exc:
+            raise SpecError(where, str(exc)) from None
+        for name, value, limit in (
+            ("budget", spec.budget, s.max_budget),
+            ("executions_per_trial", spec.executions_per_trial, s.max_executions_per_trial),
+            ("parallel_trials", spec.parallel_trials, s.max_parallel_trials),
+        ):
+            if value > limit:
+                raise SpecError(name, f"must be at most {limit} on this server, got {value}")
+        if spec.strategy not in STRATEGY_NAMES:  # CampaignSpec already limits it; belt and braces
+            raise SpecError("strategy", f"unknown strategy {spec.strategy!r}")
+        objective = objectives.parse_objective(spec.objective)
+        if objective.needs_ground_truth and not self._ground_truth_available(spec.system):
+            try:
+                objectives.require_ground_truth(objective, False)
+            except ValueError as exc:
+                raise SpecError(
+                    "objective",
+                    f"no registered {spec.system} agent has ground truth. {exc}",
+                ) from None
+        return NewCampaign(
+            name=spec.name, system=spec.system, context=context, objective=objective.value,
+            strategy=spec.strategy, budget=spec.budget,
+            executions_per_trial=spec.executions_per_trial,
+            parallel_trials=spec.parallel_trials, seed=spec.seed,
+        )
+
+    def _ground_truth_available(self, system: str) -> bool:
+        return any(
+            a.has_ground_truth and system in a.capabilities.systems
+            for a in self.store.list_agents()
+        )
+
+    def create_campaign(self, spec: CampaignSpec) -> CampaignView:
+        """Validate and store a campaign (status ``pending``); the worker queues its trials.
+
+        Does not run the tuner, so it returns at once.
+        """
+        row = self.store.create_campaign(self.validate_spec(spec), now=self._clock())
+        self.wake()
+        return self.get_campaign(row.id)
+
+    def cancel_campaign(self, campaign_id: int) -> CampaignView:
+        """Cancel (idempotent); Conflict if already completed or failed, NotFound if unknown."""
+        self.store.cancel_campaign(campaign_id, now=self._clock())
+        return self.get_campaign(campaign_id)
+
+    def get_campaign(self, campaign_id: int) -> CampaignView:
+        """Campaign, progress and best trial so far (NotFound if unknown)."""
+        c = self.store.get_campaign(campaign_id)
+        counts = self.store.trial_counts([c.id]).get(c.id, TrialCounts())
+        best = self.store.best_trial(c.id)
+        return CampaignView(c, _progress(c, counts), None if best is None else _best(c, best))
+
+    def list_campaigns(self) -> list[CampaignView]:
+        """All campaigns with progress (no best trial: that is one more query per campaign)."""
+        campaigns = self.store.list_campaigns()
+        counts = self.store.trial_counts([c.id for c in campaigns])
+        return [CampaignView(c, _progress(c, counts.get(c.id, TrialCounts()))) for c in campaigns]
+
+    def list_trials(
+        self, campaign_id: int, *, offset: int = 0, limit: int | None = None
+    ) -> list[TrialRow]:
+        return self.store.list_trials(campaign_id, offset=offset, limit=limit)
+
+    def list_executions(self, campaign_id: int, trial_id: int) -> list[ExecutionRow]:
+        """Executions of a trial of that campaign (NotFound if either is unknown or unrelated)."""
+        self.store.get_campaign(campaign_id)
+        trial = self.store.get_trial(trial_id)
+        if trial.campaign_id != campaign_id:
+            raise NotFound(f"trial {trial_id} not found in campaign {campaign_id}")
+        return self.store.list_executions(trial_id)
+
+    def list_agents(self) -> list[AgentRow]:
+        return self.store.list_agents()
+
+    def health(self) -> dict[str, str]:
+        """``{"database": "ok" | "error: ...", "worker": "running" | "stopped"}``."""
+        try:
+            self.store.ping()
+            database = "ok"
+        except Exception as exc:
+            database = f"error: {type(exc).__name__}"
+        return {"database": database, "worker": "running" if self.running else "stopped"}
+
+
+def _aware(value: datetime | None) -> datetime | None:
+    if value is None:
+        return None
+    if not isinstance(value, datetime):
+        raise InvalidReport(f"timestamps must be datetimes, got {value!r}")
+    return value.replace(tzinfo=UTC) if value.tzinfo is None else value
+
+
+def _progress(c: CampaignRow, n: TrialCounts) -> Progress:
+    return Progress(
+        trials_completed=n.completed, trials_dropped=n.dropped, trials_queued=n.queued,
+        trials_leased=n.leased, budget=c.budget, executions_recorded=n.executions,
+        executions_total=c.budget * c.executions_per_trial,
+    )
+
+
+def _best(c: CampaignRow, t: TrialRow) -> BestTrial | None:
+    if t.objective_value is None or not math.isfinite(t.objective_value):
+        return None
+    return BestTrial(
+        trial_id=t.id, seq=t.seq, theta=list(t.theta), params=dict(t.params),
+        objective=c.objective, value=float(t.objective_value), metrics=dict(t.metrics),
+    )

@@ -1,0 +1,1133 @@
+"""Storage API of the service: campaigns, trials, executions, agents and leases.
+
+Like Optuna's ``BaseStorage`` or Vizier's datastore, :class:`Store` is a small abstract contract
+and :class:`SqlStore` its SQLAlchemy implementation (SQLite or PostgreSQL). Everything the
+service knows lives here, so a new process on the same database resumes where the last stopped.
+
+Life of a trial
+---------------
+::
+
+    add_trials            take_lease                 record_execution (last missing index)
+    ---------> queued ------------------> leased -----------------------------------> completed
+                 ^                           |
+                 +---------------------------+  expire_leases / release_agent
+                      (only missing executions are leased again)
+
+    cancel_campaign: queued/leased -> cancelled
+
+A *lease* is one job handed to one agent: one trial and the execution indices that were missing
+when it was taken, valid until ``expires_at``. A trial has at most one active lease. Reports
+are idempotent on (trial, index): the first report of an index is ``"recorded"``, any later one
+(a retry, or a late agent whose lease expired and whose index was re-run elsewhere) is
+``"duplicate"`` and changes nothing. A late report whose index is *still* missing is accepted,
+whether or not its lease expired, so finished work is never thrown away. When the last missing
+execution of a trial is recorded, the trial completes with its trial means, in the same
+transaction; it is dropped when any execution had ``n_obs == 0``.
+
+Atomicity
+---------
+- SQLite: every write transaction holds the process-wide lock of its database file and starts
+  with ``BEGIN IMMEDIATE`` (``service.db``). ``take_lease`` additionally flips the trial with a
+  conditional ``UPDATE ... WHERE state = 'queued'`` and checks the row count, so even a writer in
+  another process cannot make two leases of one trial.
+- PostgreSQL: ``take_lease`` picks the trial with ``SELECT ... FOR UPDATE OF trials SKIP LOCKED``
+  so concurrent callers take different trials without waiting for each other. Other writers lock
+  rows in a fixed order (campaign, then trial, then lease) to avoid deadlocks; a deadlock or
+  serialisation failure that still happens is retried.
+
+All ``now`` arguments are aware UTC datetimes and default to the current time; they exist so
+tests can move the clock.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+import uuid
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from datetime import datetime, timedelta
+from typing import Any, Literal, TypeVar
+
+import numpy as np
+from sqlalchemy import and_, case, func, or_, select, update
+from sqlalchemy.exc import IntegrityError, OperationalError
+from sqlalchemy.orm import Session
+
+from perception.metrics import METRIC_NAMES, ExecutionMetrics, aggregate
+from service.db import (
+    AgentModel,
+    CampaignModel,
+    Database,
+    ExecutionModel,
+    LeaseModel,
+    TrialModel,
+    utcnow,
+)
+from tuner import objectives
+
+log = logging.getLogger(__name__)
+
+T = TypeVar("T")
+
+CampaignStatus = Literal["pending", "running", "completed", "cancelled", "failed"]
+TrialState = Literal["queued", "leased", "completed", "cancelled"]
+RecordResult = Literal["recorded", "duplicate"]
+
+CAMPAIGN_STATUSES: tuple[str, ...] = ("pending", "running", "completed", "cancelled", "failed")
+ACTIVE_STATUSES: tuple[str, ...] = ("pending", "running")
+TERMINAL_STATUSES: tuple[str, ...] = ("completed", "cancelled", "failed")
+TRIAL_STATES: tuple[str, ...] = ("queued", "leased", "completed", "cancelled")
+
+WILDCARD = "*"
+"""A context list containing ``"*"`` means every context of that system."""
+
+
+# -- errors ---------------------------------------------------------------------------------
+
+
+class StoreError(Exception):
+    """Base of the errors the store raises on purpose."""
+
+
+class NotFound(StoreError, LookupError):
+    """No campaign / trial / agent with that id."""
+
+
+class UnknownJob(NotFound):
+    """A report names a job id the server never handed out."""
+
+
+class InvalidReport(StoreError, ValueError):
+    """A report that cannot belong to its job: wrong trial, wrong agent, index out of range."""
+
+
+class Conflict(StoreError):
+    """The operation does not apply in the current state (e.g. cancelling a completed campaign)."""
+
+
+# -- value objects --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class NewCampaign:
+    """What ``create_campaign`` needs; values are assumed validated (``service.engine``)."""
+
+    name: str
+    system: str
+    context: str
+    objective: str
+    strategy: str
+    budget: int
+    executions_per_trial: int
+    parallel_trials: int
+    seed: int
+    strategy_options: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class CampaignRow:
+    id: int
+    name: str
+    system: str
+    context: str
+    objective: str
+    strategy: str
+    strategy_options: dict[str, Any]
+    budget: int
+    executions_per_trial: int
+    parallel_trials: int
+    seed: int
+    status: str
+    error: str | None
+    created_at: datetime
+    updated_at: datetime
+    finished_at: datetime | None
+
+
+@dataclass(frozen=True)
+class TrialCounts:
+    """Trials of one campaign by state, and how many executions were recorded."""
+
+    queued: int = 0
+    leased: int = 0
+    completed: int = 0
+    cancelled: int = 0
+    dropped: int = 0
+    executions: int = 0
+
+    @property
+    def in_flight(self) -> int:
+        """Trials asked for but not finished: queued + leased."""
+        return self.queued + self.leased
+
+
+@dataclass(frozen=True)
+class TrialRow:
+    id: int
+    campaign_id: int
+    seq: int
+    theta: list[float]
+    params: dict[str, Any]
+    state: str
+    objective_value: float | None
+    #: trial means ``sse, ape, sol, aol, n_obs`` (None while unfinished or undefined)
+    metrics: dict[str, float | None]
+    dropped: bool
+    executions_recorded: int
+    created_at: datetime
+    updated_at: datetime
+    completed_at: datetime | None
+
+
+@dataclass(frozen=True)
+class ExecutionRow:
+    id: int
+    trial_id: int
+    index: int
+    sse: float | None
+    ape: float | None
+    sol: float | None
+    aol: float | None
+    n_obs: int
+    agent: str
+    job_id: str | None
+    started_at: datetime | None
+    finished_at: datetime | None
+    recorded_at: datetime
+
+    @property
+    def metrics(self) -> dict[str, float | None]:
+        return {"sse": self.sse, "ape": self.ape, "sol": self.sol, "aol": self.aol,
+                "n_obs": float(self.n_obs)}
+
+
+@dataclass(frozen=True)
+class Capabilities:
+    """What an agent can run: systems, contexts per system (``"*"`` = any), ground truth."""
+
+    systems: tuple[str, ...]
+    contexts: Mapping[str, tuple[str, ...]]
+    has_ground_truth: bool = False
+
+    def to_json(self) -> dict[str, Any]:
+        return {"systems": list(self.systems),
+                "contexts": {k: list(v) for k, v in self.contexts.items()}}
+
+    @staticmethod
+    def from_json(data: Mapping[str, Any], has_ground_truth: bool) -> Capabilities:
+        return Capabilities(
+            systems=tuple(data.get("systems", ())),
+            contexts={k: tuple(v) for k, v in dict(data.get("contexts", {})).items()},
+            has_ground_truth=has_ground_truth,
+        )
+
+    def can_run(self, system: str, context: str, objective: str) -> bool:
+        """The same rule ``take_lease`` applies in SQL."""
+        if system not in self.systems:
+            return False
+        ctxs = self.contexts.get(system, ())
+        if WILDCARD not in ctxs and context not in ctxs:
+            return False
+        return self.has_ground_truth or not objectives.parse_objective(objective).needs_ground_truth
+
+
+@dataclass(frozen=True)
+class AgentRow:
+    name: str
+    capabilities: Capabilities
+    has_ground_truth: bool
+    online: bool
+    first_seen: datetime
+    last_seen: datetime
+
+
+@dataclass(frozen=True)
+class Lease:
+    """A job: ``executions`` of ``trial`` handed to ``agent`` until ``expires_at``."""
+
+    job_id: str
+    trial_id: int
+    agent: str
+    executions: list[int]
+    expires_at: datetime
+    active: bool
+    created_at: datetime
+    trial: TrialRow
+    campaign: CampaignRow
+
+
+# -- the contract ---------------------------------------------------------------------------
+
+
+class Store(ABC):
+    """Persistent state of the service. Implementations must be safe to call from many threads.
+
+    Lookups by id raise :class:`NotFound` for unknown ids. Timestamps are aware UTC datetimes.
+    """
+
+    # campaigns -----------------------------------------------------------------------------
+
+    @abstractmethod
+    def create_campaign(self, new: NewCampaign, *, now: datetime | None = None) -> CampaignRow:
+        """Insert a campaign with status ``pending`` and no trials; returns it with its id."""
+
+    @abstractmethod
+    def get_campaign(self, campaign_id: int) -> CampaignRow:
+        """The campaign, or NotFound."""
+
+    @abstractmethod
+    def list_campaigns(self, statuses: Iterable[str] | None = None) -> list[CampaignRow]:
+        """Campaigns (optionally only those with one of ``statuses``), oldest first."""
+
+    @abstractmethod
+    def set_campaign_status(
+        self,
+        campaign_id: int,
+        status: str,
+        *,
+        error: str | None = None,
+        expect: Iterable[str] | None = None,
+        now: datetime | None = None,
+    ) -> bool:
+        """Set ``status`` (and ``error``) if the current status is in ``expect`` (any if None).
+
+        Returns whether it changed. Terminal statuses also set ``finished_at``.
+        """
+
+    @abstractmethod
+    def cancel_campaign(self, campaign_id: int, *, now: datetime | None = None) -> CampaignRow:
+        """Cancel: status ``cancelled``, queued/leased trials ``cancelled``, leases ended.
+
+        Idempotent on a cancelled campaign; Conflict on a completed or failed one.
+        Executions reported later for its trials are still stored, but complete nothing.
+        """
+
+    @abstractmethod
+    def trial_counts(self, campaign_ids: Iterable[int] | None = None) -> dict[int, TrialCounts]:
+        """Trial counts per campaign (every requested id present, zeros if it has none)."""
+
+    # trials --------------------------------------------------------------------------------
+
+    @abstractmethod
+    def add_trials(
+        self,
+        campaign_id: int,
+        proposals: Sequence[tuple[Sequence[float], Mapping[str, Any]]],
+        *,
+        now: datetime | None = None,
+    ) -> list[TrialRow]:
+        """Queue one trial per ``(theta, params)``, with the next seq numbers.
+
+        Atomically with the campaign's state: nothing is added unless it is pending or running,
+        and never more than ``budget`` non-cancelled trials exist (extra proposals are dropped).
+        A pending campaign becomes running. Returns the trials added.
+        """
+
+    @abstractmethod
+    def get_trial(self, trial_id: int) -> TrialRow:
+        """The trial, or NotFound."""
+
+    @abstractmethod
+    def list_trials(
+        self,
+        campaign_id: int,
+        *,
+        states: Iterable[str] | None = None,
+        order: Literal["seq", "completion"] = "seq",
+        offset: int = 0,
+        limit: int | None = None,
+    ) -> list[TrialRow]:
+        """Trials of a campaign (NotFound if it does not exist), by seq or completion order."""
+
+    @abstractmethod
+    def best_trial(self, campaign_id: int) -> TrialRow | None:
+        """Best completed, non-dropped trial with a valid objective value, or None.
+
+        Best means lowest (ape, sse) or highest (sol, aol) ``objective_value``; ties go to the
+        one completed first, as ``tuner.campaign.Campaign.best`` does.
+        """
+
+    @abstractmethod
+    def list_executions(self, trial_id: int) -> list[ExecutionRow]:
+        """Executions of a trial by index (NotFound if the trial does not exist)."""
+
+    # agents --------------------------------------------------------------------------------
+
+    @abstractmethod
+    def upsert_agent(
+        self, name: str, capabilities: Capabilities, *, now: datetime | None = None
+    ) -> AgentRow:
+        """Create or update an agent: capabilities, ``online=True``, ``last_seen=now``."""
+
+    @abstractmethod
+    def set_agent_offline(self, name: str, *, now: datetime | None = None) -> bool:
+        """Mark an agent offline; False if unknown."""
+
+    @abstractmethod
+    def list_agents(self) -> list[AgentRow]:
+        """All agents ever seen, by name."""
+
+    # leases and reports --------------------------------------------------------------------
+
+    @abstractmethod
+    def take_lease(
+        self,
+        agent_name: str,
+        capabilities: Capabilities,
+        *,
+        lease_seconds: float = 30.0,
+        now: datetime | None = None,
+    ) -> Lease | None:
+        """Atomically lease the oldest queued trial of a running campaign the agent can run.
+
+        Matching: the campaign's system is in ``capabilities.systems``, its context in
+        ``capabilities.contexts[system]`` (or that list holds ``"*"``), and an ``sse`` campaign
+        needs ``has_ground_truth``. The lease covers the trial's executions still missing and
+        the trial becomes ``leased``. No two concurrent callers (threads or processes) ever get
+        the same trial. Returns None when nothing matches.
+        """
+
+    @abstractmethod
+    def get_lease(self, job_id: str) -> Lease:
+        """The lease of a job id (active or not), or UnknownJob."""
+
+    @abstractmethod
+    def record_execution(
+        self,
+        job_id: str,
+        trial_id: int,
+        index: int,
+        metrics: Mapping[str, float | None],
+        agent: str,
+        started_at: datetime | None = None,
+        finished_at: datetime | None = None,
+        *,
+        now: datetime | None = None,
+        extend_lease_seconds: float | None = None,
+    ) -> RecordResult:
+        """Store one execution's metrics; idempotent on (trial, index).
+
+        ``metrics`` has ``ape, sol, aol, n_obs`` and optionally ``sse``; NaN/inf/None are stored
+        as None (undefined). Raises UnknownJob for an unknown ``job_id``, InvalidReport when the
+        job is not for ``trial_id``, was leased to another agent, or does not cover ``index``.
+        Returns ``"duplicate"`` (nothing changes) if the index is already recorded, else
+        ``"recorded"``. A report is accepted after its lease expired if the index is still
+        missing. Recording the last missing index completes the trial (means, dropped,
+        objective value) and ends its leases; an active lease whose indices are all in ends
+        too. With ``extend_lease_seconds``, a still-active lease is extended to at least
+        ``now + extend_lease_seconds`` (a report is a heartbeat).
+        """
+
+    @abstractmethod
+    def expire_leases(self, now: datetime | None = None) -> int:
+        """End active leases with ``expires_at <= now``; their trials go back to ``queued``
+        (unless completed or cancelled meanwhile). Returns how many leases ended."""
+
+    @abstractmethod
+    def release_agent(self, name: str, *, now: datetime | None = None) -> int:
+        """End the agent's active leases as ``expire_leases`` would (the agent is gone)."""
+
+    # housekeeping --------------------------------------------------------------------------
+
+    @abstractmethod
+    def ping(self) -> None:
+        """Raise if the storage backend is unreachable."""
+
+    @abstractmethod
+    def close(self) -> None:
+        """Release connections."""
+
+
+# -- SQL implementation ---------------------------------------------------------------------
+
+
+def _finite_or_none(value: Any) -> float | None:
+    """A metric as stored: finite float, or None for missing/NaN/inf (undefined)."""
+    if value is None or isinstance(value, bool):
+        return None
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        return None
+    return v if math.isfinite(v) else None
+
+
+def _campaign_row(m: CampaignModel) -> CampaignRow:
+    return CampaignRow(
+        id=m.id, name=m.name, system=m.system, context=m.context, objective=m.objective,
+        strategy=m.strategy, strategy_options=dict(m.strategy_options or {}), budget=m.budget,
+        executions_per_trial=m.executions_per_trial, parallel_trials=m.parallel_trials,
+        seed=int(m.seed), status=m.status, error=m.error, created_at=m.created_at,
+        updated_at=m.updated_at, finished_at=m.finished_at,
+    )
+
+
+def _trial_row(m: TrialModel, executions_recorded: int) -> TrialRow:
+    return TrialRow(
+        id=m.id, campaign_id=m.campaign_id, seq=m.seq, theta=[float(x) for x in m.theta],
+        params=dict(m.params), state=m.state, objective_value=m.objective_value,
+        metrics={"sse": m.sse, "ape": m.ape, "sol": m.sol, "aol": m.aol, "n_obs": m.n_obs},
+        dropped=bool(m.dropped), executions_recorded=int(executions_recorded),
+        created_at=m.created_at, updated_at=m.updated_at, completed_at=m.completed_at,
+    )
+
+
+def _execution_row(m: ExecutionModel) -> ExecutionRow:
+    return ExecutionRow(
+        id=m.id, trial_id=m.trial_id, index=m.index, sse=m.sse, ape=m.ape, sol=m.sol,
+        aol=m.aol, n_obs=m.n_obs, agent=m.agent, job_id=m.job_id, started_at=m.started_at,
+        finished_at=m.finished_at, recorded_at=m.recorded_at,
+    )
+
+
+def _agent_row(m: AgentModel) -> AgentRow:
+    caps = Capabilities.from_json(m.capabilities or {}, bool(m.has_ground_truth))
+    return AgentRow(
+        name=m.name, capabilities=caps, has_ground_truth=bool(m.has_ground_truth),
+        online=bool(m.online), first_seen=m.first_seen, last_seen=m.last_seen,
+    )
+
+
+def trial_means(
+    executions: Sequence[ExecutionRow | ExecutionModel],
+) -> tuple[dict[str, float | None], bool]:
+    """Trial means and ``dropped`` of a complete set of executions.
+
+    Uses ``perception.metrics.aggregate`` so the service scores a trial exactly as a study
+    does: plain means (an undefined metric in any execution makes its mean undefined), AOL
+    undefined and the trial dropped when any execution had no observation.
+    """
+    arrays = {
+        name: np.array(
+            [[np.nan if (v := getattr(e, name)) is None else float(v) for e in executions]]
+        )
+        for name in METRIC_NAMES
+    }
+    agg = aggregate(ExecutionMetrics(**arrays))
+    means = {name: _finite_or_none(getattr(agg, name)[0]) for name in METRIC_NAMES}
+    return means, bool(agg.dropped[0])
+
+
+class SqlStore(Store):
+    """:class:`Store` on SQLAlchemy: ``sqlite:///file.db`` or ``postgresql+psycopg://...``.
+
+    Creates the schema on construction (``create_all``; existing tables are left alone).
+    """
+
+    #: retries of a transaction that PostgreSQL aborted for a deadlock / serialisation failure
+    MAX_RETRIES = 5
+
+    def __init__(self, url: str, *, busy_timeout_ms: int = 30_000, echo: bool = False) -> None:
+        self.db = Database(url, busy_timeout_ms=busy_timeout_ms, echo=echo)
+        self.db.create_schema()
+        self._pg = self.db.dialect == "postgresql"
+
+    def __repr__(self) -> str:
+        return f"SqlStore({self.db.url.render_as_string(hide_password=True)!r})"
+
+    # -- plumbing ---------------------------------------------------------------------------
+
+    def _retry(self, fn: Callable[[], T]) -> T:
+        for attempt in range(self.MAX_RETRIES):
+            try:
+                return fn()
+            except OperationalError as exc:
+                if attempt + 1 == self.MAX_RETRIES or not self._retryable(exc):
+                    raise
+                log.info("retrying transaction after %s", type(exc.orig).__name__)
+                time.sleep(0.01 * 2**attempt)
+        raise AssertionError("unreachable")
+
+    @staticmethod
+    def _retryable(exc: OperationalError) -> bool:
+        sqlstate = getattr(exc.orig, "sqlstate", None)
+        # 40P01 deadlock_detected, 40001 serialization_failure; SQLite: another process held
+        # the write slot longer than busy_timeout.
+        return sqlstate in ("40P01", "40001") or "database is locked" in str(exc.orig)
+
+    @staticmethod
+    def _now(now: datetime | None) -> datetime:
+        return utcnow() if now is None else now
+
+    def _lock_campaign(self, s: Session, campaign_id: int) -> CampaignModel:
+        m = s.scalar(
+            select(CampaignModel).where(CampaignModel.id == campaign_id).with_for_update()
+        )
+        if m is None:
+            raise NotFound(f"campaign {campaign_id} not found")
+        return m
+
+    def _lock_trial(self, s: Session, trial_id: int) -> TrialModel:
+        m = s.scalar(select(TrialModel).where(TrialModel.id == trial_id).with_for_update())
+        if m is None:
+            raise NotFound(f"trial {trial_id} not found")
+        return m
+
+    @staticmethod
+    def _recorded_indices(s: Session, trial_id: int) -> set[int]:
+        q = select(ExecutionModel.index).where(ExecutionModel.trial_id == trial_id)
+        return set(s.scalars(q))
+
+    @staticmethod
+    def _execution_counts(
+        s: Session, trial_ids: Sequence[int] | None, campaign_id: int | None
+    ) -> dict[int, int]:
+        q = select(ExecutionModel.trial_id, func.count()).group_by(ExecutionModel.trial_id)
+        if campaign_id is not None:
+            q = q.join(TrialModel, TrialModel.id == ExecutionModel.trial_id).where(
+                TrialModel.campaign_id == campaign_id
+            )
+        if trial_ids is not None:
+            q = q.where(ExecutionModel.trial_id.in_(trial_ids))
+        return {tid: int(n) for tid, n in s.execute(q)}
+
+    # -- campaigns --------------------------------------------------------------------------
+
+    def create_campaign(self, new: NewCampaign, *, now: datetime | None = None) -> CampaignRow:
+        now = self._now(now)
+
+        def tx() -> CampaignRow:
+            with self.db.write() as s:
+                m = CampaignModel(
+                    name=new.name, system=new.system, context=new.context,
+                    objective=new.objective, strategy=new.strategy,
+                    strategy_options=dict(new.strategy_options), budget=new.budget,
+                    executions_per_trial=new.executions_per_trial,
+                    parallel_trials=new.parallel_trials, seed=new.seed, status="pending",
+                    created_at=now, updated_at=now,
+                )
+                s.add(m)
+                s.flush()
+                return _campaign_row(m)
+
+        return self._retry(tx)
+
+    def get_campaign(self, campaign_id: int) -> CampaignRow:
+        with self.db.read() as s:
+            m = s.get(CampaignModel, campaign_id)
+            if m is None:
+                raise NotFound(f"campaign {campaign_id} not found")
+            return _campaign_row(m)
+
+    def list_campaigns(self, statuses: Iterable[str] | None = None) -> list[CampaignRow]:
+        q = select(CampaignModel).order_by(CampaignModel.id)
+        if statuses is not None:
+            q = q.where(CampaignModel.status.in_(list(statuses)))
+        with self.db.read() as s:
+            return [_campaign_row(m) for m in s.scalars(q)]
+
+    def set_campaign_status(
+        self,
+        campaign_id: int,
+        status: str,
+        *,
+        error: str | None = None,
+        expect: Iterable[str] | None = None,
+        now: datetime | None = None,
+    ) -> bool:
+        if status not in CAMPAIGN_STATUSES:
+            raise ValueError(f"unknown campaign status {status!r}")
+        now = self._now(now)
+        expected = None if expect is None else list(expect)
+
+        def tx() -> bool:
+            with self.db.write() as s:
+                m = self._lock_campaign(s, campaign_id)
+                if expected is not None and m.status not in expected:
+                    return False
+                m.status = status
+                m.error = error
+                m.updated_at = now
+                if status in TERMINAL_STATUSES:
+                    m.finished_at = now
+                return True
+
+        return self._retry(tx)
+
+    def cancel_campaign(self, campaign_id: int, *, now: datetime | None = None) -> CampaignRow:
+        now = self._now(now)
+
+        def tx() -> CampaignRow:
+            with self.db.write() as s:
+                m = self._lock_campaign(s, campaign_id)
+                if m.status == "cancelled":
+                    return _campaign_row(m)
+                if m.status in TERMINAL_STATUSES:
+                    raise Conflict(f"campaign {campaign_id} is already {m.status}")
+                trial_ids = list(s.scalars(
+                    select(TrialModel.id)
+                    .where(TrialModel.campaign_id == campaign_id,
+                           TrialModel.state.in_(("queued", "leased")))
+                    .order_by(TrialModel.id)
+                    .with_for_update()
+                ))
+                if trial_ids:
+                    s.execute(
+                        update(TrialModel).where(TrialModel.id.in_(trial_ids))
+                        .values(state="cancelled", updated_at=now)
+                    )
+                    s.execute(
+                        update(LeaseModel)
+                        .where(LeaseModel.trial_id.in_(trial_ids), LeaseModel.active.is_(True))
+                        .values(active=False, ended_at=now, end_reason="cancelled")
+                    )
+                m.status = "cancelled"
+                m.updated_at = now
+                m.finished_at = now
+                return _campaign_row(m)
+
+        return self._retry(tx)
+
+    def trial_counts(self, campaign_ids: Iterable[int] | None = None) -> dict[int, TrialCounts]:
+        ids = None if campaign_ids is None else list(campaign_ids)
+        by_state = (
+            select(TrialModel.campaign_id, TrialModel.state, func.count(),
+                   func.sum(case((TrialModel.dropped.is_(True), 1), else_=0)))
+            .group_by(TrialModel.campaign_id, TrialModel.state)
+        )
+        execs = (
+            select(TrialModel.campaign_id, func.count(ExecutionModel.id))
+            .join(ExecutionModel, ExecutionModel.trial_id == TrialModel.id)
+            .group_by(TrialModel.campaign_id)
+        )
+        if ids is not None:
+            by_state = by_state.where(TrialModel.campaign_id.in_(ids))
+            execs = execs.where(TrialModel.campaign_id.in_(ids))
+        acc: dict[int, dict[str, int]] = {}
+        with self.db.read() as s:
+            if ids is None:
+                ids = list(s.scalars(select(CampaignModel.id)))
+            for cid in ids:
+                acc[cid] = {}
+            for cid, state, n, dropped in s.execute(by_state):
+                d = acc.setdefault(cid, {})
+                d[state] = int(n)
+                if state == "completed":
+                    d["dropped"] = int(dropped or 0)
+            for cid, n in s.execute(execs):
+                acc.setdefault(cid, {})["executions"] = int(n)
+        return {cid: TrialCounts(**d) for cid, d in acc.items()}
+
+    # -- trials -----------------------------------------------------------------------------
+
+    def add_trials(
+        self,
+        campaign_id: int,
+        proposals: Sequence[tuple[Sequence[float], Mapping[str, Any]]],
+        *,
+        now: datetime | None = None,
+    ) -> list[TrialRow]:
+        now = self._now(now)
+
+        def tx() -> list[TrialRow]:
+            with self.db.write() as s:
+                # The campaign row lock serialises this with cancel_campaign and with another
+                # server process adding trials, so the budget check below stays true.
+                c = self._lock_campaign(s, campaign_id)
+                if c.status not in ACTIVE_STATUSES:
+                    return []
+                used, last_seq = s.execute(
+                    select(
+                        func.coalesce(
+                            func.sum(case((TrialModel.state != "cancelled", 1), else_=0)), 0
+                        ),
+                        func.coalesce(func.max(TrialModel.seq), 0),
+                    ).where(TrialModel.campaign_id == campaign_id)
+                ).one()
+                room = max(0, c.budget - int(used))
+                added: list[TrialModel] = []
+                for k, (theta, params) in enumerate(proposals[:room]):
+                    m = TrialModel(
+                        campaign_id=campaign_id, seq=int(last_seq) + k + 1,
+                        theta=[float(x) for x in theta], params=dict(params), state="queued",
+                        dropped=False, created_at=now, updated_at=now,
+                    )
+                    s.add(m)
+                    added.append(m)
+                if added and c.status == "pending":
+                    c.status = "running"
+                    c.updated_at = now
+                s.flush()
+                return [_trial_row(m, 0) for m in added]
+
+        return self._retry(tx)
+
+    def get_trial(self, trial_id: int) -> TrialRow:
+        with self.db.read() as s:
+            m = s.get(TrialModel, trial_id)
+            if m is None:
+                raise NotFound(f"trial {trial_id} not found")
+            n = self._execution_counts(s, [trial_id], None).get(trial_id, 0)
+            return _trial_row(m, n)
+
+    def list_trials(
+        self,
+        campaign_id: int,
+        *,
+        states: Iterable[str] | None = None,
+        order: Literal["seq", "completion"] = "seq",
+        offset: int = 0,
+        limit: int | None = None,
+    ) -> list[TrialRow]:
+        counts = (
+            select(ExecutionModel.trial_id.label("trial_id"), func.count().label("n"))
+            .join(TrialModel, TrialModel.id == ExecutionModel.trial_id)
+            .where(TrialModel.campaign_id == campaign_id)
+            .group_by(ExecutionModel.trial_id)
+            .subquery()
+        )
+        q = (
+            select(TrialModel, func.coalesce(counts.c.n, 0))
+            .outerjoin(counts, counts.c.trial_id == TrialModel.id)
+            .where(TrialModel.campaign_id == campaign_id)
+        )
+        if states is not None:
+            q = q.where(TrialModel.state.in_(list(states)))
+        if order == "completion":
+            q = q.order_by(TrialModel.completed_at.is_(None), TrialModel.completed_at,
+                           TrialModel.id)
+        else:
+            q = q.order_by(TrialModel.seq)
+        q = q.offset(max(0, int(offset)))
+        if limit is not None:
+            q = q.limit(max(0, int(limit)))
+        with self.db.read() as s:
+            if s.get(CampaignModel, campaign_id) is None:
+                raise NotFound(f"campaign {campaign_id} not found")
+            return [_trial_row(m, n) for m, n in s.execute(q)]
+
+    def best_trial(self, campaign_id: int) -> TrialRow | None:
+        with self.db.read() as s:
+            c = s.get(CampaignModel, campaign_id)
+            if c is None:
+                raise NotFound(f"campaign {campaign_id} not found")
+            value = TrialModel.objective_value
+            q = (
+                select(TrialModel)
+                .where(TrialModel.campaign_id == campaign_id, TrialModel.state == "completed",
+                       TrialModel.dropped.is_(False), value.is_not(None))
+                .order_by(
+                    value.desc() if objectives.parse_objective(c.objective).maximise else value,
+                    TrialModel.completed_at, TrialModel.id,
+                )
+                .limit(1)
+            )
+            m = s.scalar(q)
+            if m is None:
+                return None
+            return _trial_row(m, self._execution_counts(s, [m.id], None).get(m.id, 0))
+
+    def list_executions(self, trial_id: int) -> list[ExecutionRow]:
+        with self.db.read() as s:
+            if s.get(TrialModel, trial_id) is None:
+                raise NotFound(f"trial {trial_id} not found")
+            q = (select(ExecutionModel).where(ExecutionModel.trial_id == trial_id)
+                 .order_by(ExecutionModel.index))
+            return [_execution_row(m) for m in s.scalars(q)]
+
+    # -- agents -----------------------------------------------------------------------------
+
+    def upsert_agent(
+        self, name: str, capabilities: Capabilities, *, now: datetime | None = None
+    ) -> AgentRow:
+        now = self._now(now)
+
+        def tx() -> AgentRow:
+            with self.db.write() as s:
+                m = s.get(AgentModel, name, with_for_update=True)
+                if m is None:
+                    m = AgentModel(name=name, first_seen=now)
+                    s.add(m)
+                m.capabilities = capabilities.to_json()
+                m.has_ground_truth = bool(capabilities.has_ground_truth)
+                m.online = True
+                m.last_seen = now
+                s.flush()
+                return _agent_row(m)
+
+        try:
+            return self._retry(tx)
+        except IntegrityError:
+            # Two first sightings of one agent raced on PostgreSQL; the row exists now.
+            return self._retry(tx)
+
+    def set_agent_offline(self, name: str, *, now: datetime | None = None) -> bool:
+        now = self._now(now)
+
+        def tx() -> bool:
+            with self.db.write() as s:
+                res = s.execute(
+                    update(AgentModel).where(AgentModel.name == name)
+                    .values(online=False, last_seen=now)
+                )
+                return bool(res.rowcount)
+
+        return self._retry(tx)
+
+    def list_agents(self) -> list[AgentRow]:
+        with self.db.read() as s:
+            return [_agent_row(m) for m in s.scalars(select(AgentModel).order_by(AgentModel.name))]
+
+    # -- leases -----------------------------------------------------------------------------
+
+    @staticmethod
+    def _capability_filter(caps: Capabilities) -> Any | None:
+        conds = []
+        for system in dict.fromkeys(caps.systems):
+            ctxs = tuple(caps.contexts.get(system, ()))
+            if WILDCARD in ctxs:
+                conds.append(CampaignModel.system == system)
+            elif ctxs:
+                conds.append(and_(CampaignModel.system == system, CampaignModel.context.in_(ctxs)))
+        if not conds:
+            return None
+        cond = or_(*conds)
+        if not caps.has_ground_truth:
+            cond = and_(cond, CampaignModel.objective != "sse")
+        return cond
+
+    def take_lease(
+        self,
+        agent_name: str,
+        capabilities: Capabilities,
+        *,
+        lease_seconds: float = 30.0,
+        now: datetime | None = None,
+    ) -> Lease | None:
+        now = self._now(now)
+        cond = self._capability_filter(capabilities)
+        if cond is None:
+            return None
+        pick = (
+            select(TrialModel)
+            .join(CampaignModel, CampaignModel.id == TrialModel.campaign_id)
+            .where(TrialModel.state == "queued", CampaignModel.status == "running", cond)
+            .order_by(TrialModel.id)
+            .limit(1)
+        )
+        if self._pg:
+            # Concurrent callers skip rows another transaction holds instead of queueing behind
+            # it; the WHERE is re-checked on the locked row, so a just-leased trial never comes
+            # back. SQLite ignores FOR UPDATE: there the write lock serialises callers.
+            pick = pick.with_for_update(of=TrialModel, skip_locked=True)
+
+        def tx() -> Lease | None:
+            with self.db.write() as s:
+                # A queued trial normally misses at least one execution; if one does not (it
+                # was completed by a late report in a way we did not foresee), complete it and
+                # look again rather than hand out an empty job.
+                for _ in range(8):
+                    trial = s.scalar(pick)
+                    if trial is None:
+                        return None
+                    campaign = s.get(CampaignModel, trial.campaign_id)
+                    assert campaign is not None
+                    done = self._recorded_indices(s, trial.id)
+                    missing = [i for i in range(campaign.executions_per_trial) if i not in done]
+                    if not missing:
+                        self._complete_trial(s, trial, campaign, now)
+                        continue
+                    flipped = s.execute(
+                        update(TrialModel)
+                        .where(TrialModel.id == trial.id, TrialModel.state == "queued")
+                        .values(state="leased", updated_at=now)
+                        .execution_options(synchronize_session=False)
+                    ).rowcount
+                    if flipped != 1:
+                        # Taken by a writer outside this process's lock: try the next one.
+                        s.expire(trial)
+                        continue
+                    s.refresh(trial)
+                    lease = LeaseModel(
+                        id=uuid.uuid4().hex, trial_id=trial.id, agent=agent_name,
+                        executions=missing, expires_at=now + timedelta(seconds=lease_seconds),
+                        active=True, created_at=now,
+                    )
+                    s.add(lease)
+                    s.flush()
+                    return self._lease(lease, trial, campaign, len(done))
+                return None
+
+        return self._retry(tx)
+
+    @staticmethod
+    def _lease(m: LeaseModel, trial: TrialModel, campaign: CampaignModel, n_done: int) -> Lease:
+        return Lease(
+            job_id=m.id, trial_id=m.trial_id, agent=m.agent,
+            executions=[int(i) for i in m.executions], expires_at=m.expires_at,
+            active=bool(m.active), created_at=m.created_at, trial=_trial_row(trial, n_done),
+            campaign=_campaign_row(campaign),
+        )
+
+    def get_lease(self, job_id: str) -> Lease:
+        with self.db.read() as s:
+            m = s.get(LeaseModel, job_id)
+            if m is None:
+                raise UnknownJob(f"unknown job {job_id!r}")
+            trial = s.get(TrialModel, m.trial_id)
+            assert trial is not None
+            campaign = s.get(CampaignModel, trial.campaign_id)
+            assert campaign is not None
+            n = self._execution_counts(s, [trial.id], None).get(trial.id, 0)
+            return self._lease(m, trial, campaign, n)
+
+    def record_execution(
+        self,
+        job_id: str,
+        trial_id: int,
+        index: int,
+        metrics: Mapping[str, float | None],
+        agent: str,
+        started_at: datetime | None = None,
+        finished_at: datetime | None = None,
+        *,
+        now: datetime | None = None,
+        extend_lease_seconds: float | None = None,
+    ) -> RecordResult:
+        now = self._now(now)
+        values = {name: _finite_or_none(metrics.get(name)) for name in METRIC_NAMES}
+        n_obs = values["n_obs"]
+        if n_obs is None or n_obs < 0 or n_obs != int(n_obs):
+            raise InvalidReport(
+                f"n_obs must be a non-negative integer, got {metrics.get('n_obs')!r}"
+            )
+
+        def tx() -> RecordResult:
+            with self.db.write() as s:
+                lease = s.get(LeaseModel, job_id)
+                if lease is None:
+                    raise UnknownJob(f"unknown job {job_id!r}")
+                if lease.trial_id != trial_id:
+                    raise InvalidReport(
+                        f"job {job_id} is for trial {lease.trial_id}, not trial {trial_id}"
+                    )
+                if lease.agent != agent:
+                    raise InvalidReport(
+                        f"job {job_id} was leased to agent {lease.agent!r}, not {agent!r}"
+                    )
+                # Lock order campaign -> trial -> lease; the campaign is only read here.
+                trial = self._lock_trial(s, trial_id)
+                campaign = s.get(CampaignModel, trial.campaign_id)
+                assert campaign is not None
+                n_exec = campaign.executions_per_trial
+                if not 0 <= index < n_exec:
+                    raise InvalidReport(
+                        f"execution index {index} is out of range for trial {trial_id} "
+                        f"(0..{n_exec - 1})"
+                    )
+                if index not in lease.executions:
+                    raise InvalidReport(
+                        f"job {job_id} covers executions {sorted(lease.executions)}, not {index}"
+                    )
+                s.refresh(lease, with_for_update=True)
+                done = self._recorded_indices(s, trial_id)
+                if index in done:
+                    return "duplicate"
+                try:
+                    # The unique constraint is the last word on idempotence, e.g. against a
+                    # second server process on the same database.
+                    with s.begin_nested():
+                        s.add(ExecutionModel(
+                            trial_id=trial_id, index=index, sse=values["sse"],
+                            ape=values["ape"], sol=values["sol"], aol=values["aol"],
+                            n_obs=int(n_obs), agent=agent, job_id=job_id,
+                            started_at=started_at, finished_at=finished_at, recorded_at=now,
+                        ))
+                except IntegrityError:
+                    return "duplicate"
+                done.add(index)
+                if lease.active:
+                    if set(lease.executions) <= done:
+                        lease.active, lease.ended_at, lease.end_reason = False, now, "done"
+                    elif extend_lease_seconds is not None:
+                        lease.expires_at = max(
+                            lease.expires_at, now + timedelta(seconds=extend_lease_seconds)
+                        )
+                if len(done) >= n_exec and trial.state not in ("completed", "cancelled"):
+                    self._complete_trial(s, trial, campaign, now)
+                return "recorded"
+
+        return self._retry(tx)
+
+    def _complete_trial(
+        self, s: Session, trial: TrialModel, campaign: CampaignModel, now: datetime
+    ) -> None:
+        rows = list(s.scalars(
+            select(ExecutionModel).where(ExecutionModel.trial_id == trial.id)
+            .order_by(ExecutionModel.index)
+        ))
+        means, dropped = trial_means(rows)
+        for name, v in means.items():
+            setattr(trial, name, v)
+        raw = means.get(campaign.objective)
+        trial.objective_value = raw if objectives.is_valid_raw(campaign.objective, raw) else None
+        trial.dropped = dropped
+        trial.state = "completed"
+        trial.completed_at = now
+        trial.updated_at = now
+        s.execute(
+            update(LeaseModel)
+            .where(LeaseModel.trial_id == trial.id, LeaseModel.active.is_(True))
+            .values(active=False, ended_at=now, end_reason="completed")
+            .execution_options(synchronize_session=False)
+        )
+
+    def _end_lease(self, job_id: str, trial_id: int, reason: str, now: datetime,
+                   expired_only: bool) -> bool:
+        def tx() -> bool:
+            with self.db.write() as s:
+                trial = s.scalar(
+                    select(TrialModel).where(TrialModel.id == trial_id).with_for_update()
+                )
+                lease = s.scalar(
+                    select(LeaseModel).where(LeaseModel.id == job_id).with_for_update()
+                )
+                if trial is None or lease is None or not lease.active:
+                    return False
+                if expired_only and lease.expires_at > now:
+                    return False  # extended by a report since we looked
+                lease.active, lease.ended_at, lease.end_reason = False, now, reason
+                others = s.scalar(
+                    select(func.count()).select_from(LeaseModel)
+                    .where(LeaseModel.trial_id == trial_id, LeaseModel.active.is_(True),
+                           LeaseModel.id != job_id)
+                )
+                if trial.state == "leased" and not others:
+                    trial.state = "queued"
+                    trial.updated_at = now
+                return True
+
+        return self._retry(tx)
+
+    def expire_leases(self, now: datetime | None = None) -> int:
+        now = self._now(now)
+        with self.db.read() as s:
+            due = list(s.execute(
+                select(LeaseModel.id, LeaseModel.trial_id)
+                .where(LeaseModel.active.is_(True), LeaseModel.expires_at <= now)
+                .order_by(LeaseModel.expires_at)
+            ))
+        # One short transaction per lease: each locks one trial, so no cycle with a
+        # cancel_campaign that locks many.
+        return sum(self._end_lease(jid, tid, "expired", now, True) for jid, tid in due)
+
+    def release_agent(self, name: str, *, now: datetime | None = None) -> int:
+        now = self._now(now)
+        with self.db.read() as s:
+            held = list(s.execute(
+                select(LeaseModel.id, LeaseModel.trial_id)
+                .where(LeaseModel.active.is_(True), LeaseModel.agent == name)
+            ))
+        return sum(self._end_lease(jid, tid, "released", now, False) for jid, tid in held)
+
+    # -- housekeeping -----------------------------------------------------------------------
+
+    def ping(self) -> None:
+        self.db.ping()
+
+    def close(self) -> None:
+        self.db.dispose()
