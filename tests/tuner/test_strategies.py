@@ -1,0 +1,311 @@
+"""Strategies: the ask/tell contract, exact rebuilds, the paper protocol and GP-BO quality."""
+
+from __future__ import annotations
+
+import json
+import random
+import time
+from typing import Any
+
+import numpy as np
+import pytest
+
+from tuner.strategies import STRATEGY_NAMES, Strategy, make_strategy, rebuild
+from tuner.strategies.base import first_unused_draw
+from tuner.strategies.paper import PaperStrategy
+
+DIM = 6
+HARTMANN_MIN = -3.32237
+
+_A = np.array(
+    [
+        [10, 3, 17, 3.5, 1.7, 8],
+        [0.05, 10, 17, 0.1, 8, 14],
+        [3, 3.5, 1.7, 10, 17, 8],
+        [17, 8, 0.05, 10, 0.1, 14],
+    ]
+)
+_P = 1e-4 * np.array(
+    [
+        [1312, 1696, 5569, 124, 8283, 5886],
+        [2329, 4135, 8307, 3736, 1004, 9991],
+        [2348, 1451, 3522, 2883, 3047, 6650],
+        [4047, 8828, 8732, 5743, 1091, 381],
+    ]
+)
+_ALPHA = np.array([1.0, 1.2, 3.0, 3.2])
+
+
+def hartmann6(theta: np.ndarray) -> float:
+    """Hartmann-6 on theta in [-1, 1]^6, mapped onto [0, 1]^6; global minimum -3.32237."""
+    x = (np.asarray(theta) + 1.0) / 2.0
+    return float(-np.sum(_ALPHA * np.exp(-np.sum(_A * (x - _P) ** 2, axis=1))))
+
+
+# Small paper phases keep the tests fast while still crossing into the local phase.
+OPTIONS: dict[str, dict[str, Any]] = {
+    "gp-bo": {},
+    "random": {},
+    "paper": {"n_global": 8, "n_local": 5},
+}
+
+
+def _make(name: str, seed: int = 0) -> Strategy:
+    return make_strategy(name, seed, **OPTIONS[name])
+
+
+def _assert_distinct_in_bounds(points: list[np.ndarray]) -> None:
+    arr = np.array(points)
+    assert arr.shape == (len(points), DIM)
+    assert all(p.dtype == np.float64 and p.shape == (DIM,) for p in points)
+    assert np.all(arr >= -1.0) and np.all(arr <= 1.0)
+    gaps = np.abs(arr[:, None, :] - arr[None, :, :]).max(axis=2)
+    np.fill_diagonal(gaps, np.inf)
+    assert gaps.min() > 1e-6
+
+
+def _drive(s: Strategy, n_tells: int) -> None:
+    """Mixed batch asks and partial tells, as a service with parallel trials would do."""
+    while len(s.history) < n_tells:
+        batch = s.ask(3)
+        for theta in batch[:2]:
+            s.tell(theta, hartmann6(theta))
+    for theta in s.pending:  # finish the stragglers so nothing is pending
+        s.tell(theta, hartmann6(theta))
+
+
+@pytest.mark.parametrize("name", STRATEGY_NAMES)
+def test_batch_ask_is_distinct_inside_bounds_and_pending(name: str) -> None:
+    s = _make(name)
+    _drive(s, 12)  # gp-bo: past its 10-point design; paper: into the local phase
+    told = [theta for theta, _ in s.history]
+    first = s.ask(4)
+    second = s.ask(3)  # asking again without telling must avoid the pending points
+    _assert_distinct_in_bounds(told + first + second)
+    assert len(s.pending) == 7
+    s.tell(first[1], 0.5)
+    assert len(s.pending) == 6
+    assert all(not np.array_equal(p, first[1]) for p in s.pending)
+
+
+@pytest.mark.parametrize("name", STRATEGY_NAMES)
+def test_rebuild_proposes_what_the_live_strategy_proposes(name: str) -> None:
+    live = _make(name, seed=3)
+    _drive(live, 15)
+    assert not live.pending and len(live.history) >= 15
+    # The history goes through a database as JSON and comes back in another order.
+    stored = json.loads(json.dumps([(t.tolist(), v) for t, v in live.history]))
+    random.Random(0).shuffle(stored)
+    rebuilt = rebuild(name, 3, stored, **OPTIONS[name])
+    assert len(rebuilt.history) == len(live.history)
+    assert np.array_equal(rebuilt.ask()[0], live.ask()[0])
+    # ... and they stay in step through a batch with one point still pending.
+    a, b = live.ask(3), rebuilt.ask(3)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+    for s in (live, rebuilt):
+        s.tell(a[0], hartmann6(a[0]))
+        s.tell(a[2], hartmann6(a[2]))
+    again = rebuild(name, 3, live.history, pending=live.pending, **OPTIONS[name])
+    nxt = live.ask()[0]
+    assert np.array_equal(rebuilt.ask()[0], nxt)
+    assert np.array_equal(again.ask()[0], nxt)
+
+
+@pytest.mark.parametrize("name", STRATEGY_NAMES)
+def test_seed_matters(name: str) -> None:
+    assert not np.array_equal(_make(name, 1).ask()[0], _make(name, 2).ask()[0])
+
+
+def test_rebuild_without_pending_reproposes_lost_points() -> None:
+    live = make_strategy("random", 5)
+    a, b, c = live.ask(3)
+    live.tell(b, 1.0)
+    # a and c were asked but never stored: a rebuild offers them again, in stream order
+    rebuilt = rebuild("random", 5, live.history)
+    assert [p.tolist() for p in rebuilt.ask(3)] == [a.tolist(), c.tolist(), live.ask()[0].tolist()]
+
+
+def test_random_point_k_is_draw_k_of_the_seeded_stream() -> None:
+    batch = make_strategy("random", 7).ask(10)
+    one_by_one = make_strategy("random", 7)
+    for expected in batch:
+        theta = one_by_one.ask()[0]
+        assert np.array_equal(theta, expected)
+        one_by_one.tell(theta, float(np.sum(theta**2)))
+
+
+def test_base_replaces_colliding_proposals() -> None:
+    class Stubborn(Strategy):
+        def _propose(
+            self, told_x: np.ndarray, told_y: np.ndarray, pending: np.ndarray
+        ) -> np.ndarray:
+            return np.zeros(self.dim)
+
+    s = Stubborn(seed=0, dim=3)
+    pts = s.ask(4)
+    assert np.array_equal(pts[0], np.zeros(3))
+    arr = np.array(pts)
+    gaps = np.abs(arr[:, None] - arr[None]).max(axis=2) + np.eye(4)
+    assert gaps.min() > 1e-6
+    assert np.array_equal(pts[1], first_unused_draw(0, 1_000_003, 3, arr[:1]))
+
+
+def test_paper_protocol_global_then_local() -> None:
+    s = PaperStrategy(seed=11, n_global=20, n_local=6)
+    assert s.protocol_size == 26
+    globals_ = s.ask(20)
+    # the global phase is the random strategy's stream
+    assert all(
+        np.array_equal(g, r)
+        for g, r in zip(globals_, make_strategy("random", 11).ask(20), strict=True)
+    )
+    for theta in globals_:
+        s.tell(theta, hartmann6(theta))
+    best = min(s.history, key=lambda tv: tv[1])[0]
+    local = s.ask(6) + s.ask(2)  # beyond n_local the local box keeps being sampled
+    _assert_distinct_in_bounds(globals_ + local)
+    lo, hi = np.maximum(-1.0, best - 0.1), np.minimum(1.0, best + 0.1)
+    for theta in local:
+        assert np.all(theta >= lo) and np.all(theta <= hi)
+    # uniform in the box, not piled up at the centre
+    spread = np.ptp(np.array(local), axis=0)
+    assert np.all(spread > 0.05)
+
+
+def test_paper_local_box_is_clipped_to_the_bounds() -> None:
+    s = PaperStrategy(seed=2, n_global=10, n_local=20, radius=0.5)
+    gl = s.ask(10)
+    corner = max(gl, key=lambda t: float(np.sum(t)))
+    for theta in gl:  # make the point nearest the (1, ..., 1) corner the best
+        s.tell(theta, -float(np.sum(theta)))
+    local = np.array(s.ask(20))
+    lo, hi = np.maximum(-1.0, corner - 0.5), np.minimum(1.0, corner + 0.5)
+    assert np.all(local >= lo) and np.all(local <= hi)
+    assert np.all(local <= 1.0)
+
+
+def test_paper_local_phase_before_all_globals_are_told() -> None:
+    s = PaperStrategy(seed=4, n_global=5, n_local=3)
+    gl = s.ask(5)
+    s.tell(gl[0], 2.0)
+    s.tell(gl[3], -1.0)  # best so far
+    s.tell(gl[4], 0.0)
+    local = s.ask()[0]
+    assert np.abs(local - gl[3]).max() <= 0.1
+    # nothing told at all: the local box sits at the centre of the space
+    empty = PaperStrategy(seed=4, n_global=0, n_local=3)
+    assert np.abs(empty.ask()[0]).max() <= 0.1
+
+
+def test_gp_bo_starts_with_a_latin_hypercube() -> None:
+    s = make_strategy("gp-bo", 0, n_initial_points=8)
+    pts = np.array(s.ask(8))
+    strata = np.floor((pts + 1.0) / 2.0 * 8).astype(int)
+    for j in range(DIM):  # one point per stratum in every coordinate
+        assert sorted(strata[:, j]) == list(range(8))
+    assert np.array_equal(pts, s.initial_design)  # type: ignore[attr-defined]
+
+
+def test_gp_bo_first_batch_larger_than_the_design() -> None:
+    s = make_strategy("gp-bo", 0, n_initial_points=4)
+    pts = s.ask(7)  # 4 design points, then uniform draws: nothing told, no GP yet
+    assert np.array_equal(np.array(pts[:4]), s.initial_design)  # type: ignore[attr-defined]
+    _assert_distinct_in_bounds(pts)
+
+
+@pytest.mark.filterwarnings("ignore::sklearn.exceptions.ConvergenceWarning")
+def test_fast_std_matches_skopt_predict() -> None:
+    from skopt.learning import GaussianProcessRegressor
+    from skopt.utils import cook_estimator
+
+    from tuner.strategies.gp_bo import FastStdGPR
+
+    rng = np.random.default_rng(0)
+    x = rng.uniform(0.0, 1.0, (60, DIM))
+    y = np.sin(3.0 * x.sum(axis=1)) + 0.05 * rng.normal(size=60)
+    kernel = cook_estimator("GP", space=[(-1.0, 1.0)] * DIM, random_state=0).kernel
+    ref = GaussianProcessRegressor(
+        kernel=kernel, normalize_y=True, noise="gaussian", random_state=0
+    )
+    fast = FastStdGPR(kernel=kernel, normalize_y=True, noise="gaussian", random_state=0)
+    ref.fit(x, y)
+    fast.fit(x, y)
+    q = np.concatenate([rng.uniform(0.0, 1.0, (500, DIM)), x[:5]])
+    (m_ref, s_ref), (m_fast, s_fast) = ref.predict(q, return_std=True), fast.predict(q, True)
+    np.testing.assert_allclose(m_fast, m_ref, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(s_fast, s_ref, rtol=1e-8, atol=1e-10)
+    assert s_ref[:500].min() > s_ref[500:].max()  # random queries are off the data
+
+
+def test_gp_bo_options() -> None:
+    for acq in ("EI", "gp_hedge", "LCB"):
+        s = make_strategy("gp-bo", 1, n_initial_points=4, acq_func=acq)
+        for theta in s.ask(4):
+            s.tell(theta, hartmann6(theta))
+        _assert_distinct_in_bounds([t for t, _ in s.history] + s.ask(2))
+    with pytest.raises(ValueError, match="unknown acq_func 'UCB'; choose one of EI, gp_hedge"):
+        make_strategy("gp-bo", 0, acq_func="UCB")
+    with pytest.raises(ValueError, match="n_initial_points must be an integer >= 0"):
+        make_strategy("gp-bo", 0, n_initial_points=-1)
+
+
+def test_gp_bo_reaches_hartmann_optimum() -> None:
+    s = make_strategy("gp-bo", 0, acq_func="EI")
+    best = np.inf
+    t0 = time.perf_counter()
+    for _ in range(60):
+        theta = s.ask()[0]
+        value = hartmann6(theta)
+        best = min(best, value)
+        s.tell(theta, value)
+    elapsed = time.perf_counter() - t0
+    print(f"gp-bo Hartmann-6 seed 0: best {best:.4f} after 60 evaluations in {elapsed:.1f} s")
+    assert HARTMANN_MIN - 1e-6 <= best <= -3.0
+
+
+def test_unknown_strategy_and_options() -> None:
+    with pytest.raises(
+        ValueError, match="unknown strategy 'tpe'; choose one of gp-bo, random, paper"
+    ):
+        make_strategy("tpe", 0)
+    with pytest.raises(ValueError, match="unknown strategy"):
+        rebuild("tpe", 0, [])
+    with pytest.raises(ValueError, match=r"unknown option\(s\) for strategy 'random': n_global"):
+        make_strategy("random", 0, n_global=3)
+    with pytest.raises(ValueError, match="seed must be a non-negative integer"):
+        make_strategy("random", -1)
+    with pytest.raises(ValueError, match="n_local must be an integer >= 0"):
+        make_strategy("paper", 0, n_local=2.5)
+
+
+@pytest.mark.parametrize("name", STRATEGY_NAMES)
+@pytest.mark.parametrize("n", [0, -2, 1.5, True, "3"])
+def test_ask_rejects_bad_n(name: str, n: object) -> None:
+    with pytest.raises(ValueError, match=r"ask\(n\) needs an integer n >= 1"):
+        _make(name).ask(n)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("name", STRATEGY_NAMES)
+def test_tell_rejects_bad_arguments(name: str) -> None:
+    s = _make(name)
+    with pytest.raises(ValueError, match=r"theta must have shape \(6,\), got \(5,\)"):
+        s.tell(np.zeros(5), 1.0)
+    with pytest.raises(ValueError, match=r"theta must have shape \(6,\), got \(6, 1\)"):
+        s.tell(np.zeros((6, 1)), 1.0)
+    with pytest.raises(ValueError, match="theta must lie in"):
+        s.tell(np.full(6, 1.5), 1.0)
+    with pytest.raises(ValueError, match="theta must be finite"):
+        s.tell(np.full(6, np.nan), 1.0)
+    for bad in (np.nan, np.inf, None, "1.0"):
+        with pytest.raises(ValueError, match="value must be"):
+            s.tell(np.zeros(6), bad)  # type: ignore[arg-type]
+    assert s.history == []
+
+
+def test_discard_forgets_a_pending_point() -> None:
+    s = make_strategy("random", 0)
+    a, b = s.ask(2)
+    assert s.discard(a) is True
+    assert s.discard(a) is False
+    assert [p.tolist() for p in s.pending] == [b.tolist()]
+    assert np.array_equal(s.ask()[0], a)  # a is free again
