@@ -42,6 +42,7 @@ import zenoh
 
 from robot_agent.backends import RobotBackend
 from service import protocol as wire
+from service.dispatch import zenoh_config, zenoh_error
 
 log = logging.getLogger("apetune.agent")
 
@@ -140,8 +141,6 @@ class Agent:
 
         The session is closed and the backend released on every exit path.
         """
-        from service.dispatch import zenoh_config
-
         conf = zenoh_config(
             mode=self.options.mode,
             connect=self.options.connect,
@@ -186,7 +185,8 @@ class Agent:
                 limit = self.options.connect_timeout
                 if limit is not None and waited >= limit:
                     raise AgentError(
-                        f"cannot connect to {self.options.connect} after {waited:.0f} s: {exc} "
+                        f"cannot connect to {self.options.connect} after {waited:.1f} s: "
+                        f"{zenoh_error(exc)} "
                         "(is the server running? are the Zenoh user/password right?)"
                     ) from None
                 # Log the first failure and then every tenth, not a line per retry.
@@ -204,7 +204,7 @@ class Agent:
         try:
             replies = list(self._session.get(key, payload=payload, timeout=timeout))
         except zenoh.ZError as exc:
-            return "none", f"query failed: {exc}"
+            return "none", f"query failed: {zenoh_error(exc)}"
         if not replies:
             return "none", "no server is serving this key"
         # One server per key prefix is the deployment rule; if two answer, the first wins.

@@ -48,6 +48,11 @@ log = logging.getLogger("apetune.dispatch")
 _SCOUTING_RE = re.compile(r"""["']?\bscouting\b["']?\s*:""")
 
 
+def zenoh_error(exc: BaseException) -> str:
+    """A Zenoh error without the Rust source location it carries ("... at /root/.cargo/...")."""
+    return str(exc).split("  at /", 1)[0].strip()
+
+
 def zenoh_config(
     *,
     mode: str,
@@ -90,7 +95,7 @@ def zenoh_config(
     except OSError as exc:
         raise ValueError(f"cannot read Zenoh config file {config_file}: {exc}") from None
     except zenoh.ZError as exc:
-        raise ValueError(f"invalid Zenoh configuration: {exc}") from None
+        raise ValueError(f"invalid Zenoh configuration: {zenoh_error(exc)}") from None
     return conf
 
 
@@ -137,8 +142,13 @@ class Dispatcher:
         retry_after: float | None = None,
         config: zenoh.Config | None = None,
     ) -> None:
+        # Imported here, not at module level: the agent imports zenoh_config from this module
+        # and must not need the server's database stack to do so.
+        from sqlalchemy.exc import DBAPIError
+
         from service import engine as engine_module
 
+        self._db_errors: tuple[type[BaseException], ...] = (DBAPIError,)
         self._engine = engine
         self._settings = settings
         self._types = engine_module
@@ -179,7 +189,7 @@ class Dispatcher:
             self._session = zenoh.open(conf)
         except zenoh.ZError as exc:
             self._shutdown_pools()
-            raise ValueError(f"cannot open the Zenoh session: {exc}") from None
+            raise ValueError(f"cannot open the Zenoh session: {zenoh_error(exc)}") from None
         self._closing = False
         s = self._session
         self._declared = [
@@ -306,6 +316,9 @@ class Dispatcher:
             job = self._engine.pull_job(agent)
         except ValueError as exc:
             return self._fail("invalid", str(exc))
+        except self._db_errors as exc:
+            log.warning("database error in pull_job: %s", exc)
+            return self._fail("unavailable", f"database unavailable: {type(exc).__name__}")
         except Exception as exc:
             log.exception("pull_job failed for %s", request.agent)
             return self._fail("internal", f"pull_job failed: {type(exc).__name__}: {exc}")
@@ -326,9 +339,16 @@ class Dispatcher:
             result = wire.decode_execution_result(data)
         except wire.ProtocolError as exc:
             return self._fail(exc.code, exc.message)
+        try:
+            # The engine's trial ids are integers; on the wire every id is an opaque string.
+            trial_id = int(result.trial_id)
+        except ValueError:
+            return self._fail(
+                "invalid", f"trial_id {result.trial_id!r} is not one of this server's"
+            )
         report = self._types.ExecutionReport(
             job_id=result.job_id,
-            trial_id=result.trial_id,
+            trial_id=trial_id,
             index=result.index,
             metrics=result.metrics.as_floats(),
             agent=result.agent,
@@ -339,8 +359,11 @@ class Dispatcher:
             ack = self._engine.report_execution(report)
         except self._types.UnknownJob as exc:
             return self._fail("unknown_job", str(exc) or f"unknown job {result.job_id}")
-        except ValueError as exc:
+        except ValueError as exc:  # InvalidReport: another trial's or agent's job, bad index
             return self._fail("invalid", str(exc))
+        except self._db_errors as exc:
+            log.warning("database error in report_execution: %s", exc)
+            return self._fail("unavailable", f"database unavailable: {type(exc).__name__}")
         except Exception as exc:
             log.exception("report_execution failed for %s/%s", result.trial_id, result.index)
             return self._fail("internal", f"report_execution failed: {type(exc).__name__}: {exc}")
@@ -356,15 +379,31 @@ class Dispatcher:
     def _agent_event(self, name: str, alive: bool) -> None:
         try:
             if alive:
-                info = self._known.get(name) or self._types.AgentInfo(
-                    name=name, systems=[], contexts={}, has_ground_truth=False
-                )
+                info = self._known.get(name) or self._stored_agent(name)
+                if info is None:
+                    # A token says nothing about capabilities; registering the agent with none
+                    # would hide it from ground-truth checks. Its first pull registers it.
+                    log.info("agent %s joined (capabilities come with its first pull)", name)
+                    return
                 self._engine.agent_seen(info)
             else:
                 self._engine.agent_lost(name)
             log.info("agent %s %s", name, "joined" if alive else "left")
         except Exception:
             log.exception("liveliness event for %s failed", name)
+
+    def _stored_agent(self, name: str) -> Any:
+        """The AgentInfo the database remembers for ``name`` (after a server restart), or None."""
+        for row in self._engine.list_agents():
+            if row.name == name:
+                caps = row.capabilities
+                return self._types.AgentInfo(
+                    name=name,
+                    systems=list(caps.systems),
+                    contexts={k: list(v) for k, v in caps.contexts.items()},
+                    has_ground_truth=row.has_ground_truth,
+                )
+        return None
 
 
 def job_to_wire(job: Any) -> wire.Job:

@@ -133,6 +133,9 @@ JOBS_PULL = KEYS.jobs_pull
 RESULTS_REPORT = KEYS.results_report
 AGENTS_ALL = KEYS.agents_all
 
+#: In ``Capabilities.contexts``, "every context of this system".
+WILDCARD = "*"
+
 #: Messages larger than this are refused before parsing (a job or a result is < 4 KiB).
 MAX_MESSAGE_BYTES = 1 << 20
 
@@ -180,7 +183,8 @@ class Capabilities(BaseModel):
 
     ``systems``: system kinds ('sim', 'vo', 'lo', or a custom kind the server knows).
     ``contexts``: for each system, the contexts (sim: sensor model DN/DNR/DNRC; vo: carpet,
-    concrete; lo: clear, clutter) the robot can run. Every system needs at least one context.
+    concrete; lo: clear, clutter) the robot can run; ``"*"`` means any context of that system.
+    Every system needs at least one entry.
     ``has_ground_truth``: whether the robot measures ground truth (motion capture), i.e. whether
     the ``sse`` it reports is meaningful.
     """
@@ -202,7 +206,9 @@ class Capabilities(BaseModel):
         return self
 
     def can_run(self, system: str, context: str) -> bool:
-        return system in self.systems and context in self.contexts.get(system, [])
+        """Whether a job of ``system``/``context`` fits (``"*"`` in contexts: any context)."""
+        contexts = self.contexts.get(system, [])
+        return system in self.systems and (context in contexts or WILDCARD in contexts)
 
 
 class JobRequest(_Message):
