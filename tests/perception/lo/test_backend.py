@@ -1,0 +1,123 @@
+"""LOBackend: recordings, save/load replay, OdometrySystem integration, clear errors."""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+
+def _bind_perception_lo() -> None:
+    """Make ``perception.lo`` the real package before importing from it.
+
+    ``tests`` has no ``__init__.py`` and holds a conftest, so pytest's default import mode puts
+    ``tests`` on sys.path and ``perception`` / ``perception.lo`` resolve to the *test*
+    directories as namespace packages (the editable install's finder comes after). Children of
+    ``perception`` still load, grandchildren such as ``perception.lo.lidar`` do not. No-op when
+    the real package is already bound (e.g. under ``python -m pytest``).
+    """
+    if getattr(importlib.import_module("perception.lo"), "__file__", None):
+        return
+    real = Path(importlib.util.find_spec("perception.params").origin).parent / "lo"
+    spec = importlib.util.spec_from_file_location(
+        "perception.lo", real / "__init__.py", submodule_search_locations=[str(real)]
+    )
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["perception.lo"] = module
+    spec.loader.exec_module(module)
+    sys.modules["perception"].lo = module
+
+
+_bind_perception_lo()
+
+from perception.lo.backend import LOBackend  # noqa: E402
+from perception.params import LO_SPACE  # noqa: E402
+from perception.recording import Recording  # noqa: E402
+from perception.trajectory import MotionProfile  # noqa: E402
+from tuner.odometry import OdometrySystem, make_backend  # noqa: E402
+
+#: Paper Table III (clear), clamped to Table I's ranges (238 ICP iterations -> 100).
+PAPER_CLEAR = {
+    "voxel_width": 0.034,
+    "icp_max_iterations": 100,
+    "icp_max_corr_dist": 0.198,
+    "icp_max_error": 0.076,
+    "ransac_iterations": 93,
+    "ransac_inlier_threshold": 0.71,
+}
+SHORT = MotionProfile(stationary_s=0.3, forward_distance=0.2, turn_angle=0.6)
+
+
+@pytest.fixture(scope="module")
+def recording() -> Recording:
+    return LOBackend("clutter").record(np.random.default_rng(0), SHORT)
+
+
+def test_recording_layout(recording: Recording) -> None:
+    assert recording.kind == "lo" and recording.context == "clutter"
+    ranges, lidar = recording.sensor["ranges"], recording.sensor["lidar"]
+    assert ranges.dtype == np.float32 and ranges.shape == (len(recording.sensor_t), 682)
+    assert lidar.dtype == np.int8 and set(lidar.tolist()) == {0, 1}
+    assert recording.sensor_t[0] == 0.0 and np.all(np.diff(recording.sensor_t) > 0)
+    assert recording.has_ground_truth
+    dt = np.diff(recording.mocap_t)
+    np.testing.assert_allclose(dt, 0.005)
+    assert recording.mocap_pose.shape == (len(recording.mocap_t), 3)
+    mounts = recording.meta["mounts"]
+    assert [m["name"] for m in mounts] == ["front", "back"]
+    assert recording.meta["lidar"]["beams"] == 682
+
+
+def test_recording_round_trips_and_replays_identically(
+    recording: Recording, tmp_path: Path
+) -> None:
+    backend = LOBackend("clutter")
+    path = recording.save(tmp_path / "exec.npz")
+    loaded = Recording.load(path)
+    np.testing.assert_array_equal(loaded.sensor["ranges"], recording.sensor["ranges"])
+    assert loaded.meta == recording.meta
+    t0, v0 = backend.observe(recording, PAPER_CLEAR)
+    t1, v1 = backend.observe(loaded, PAPER_CLEAR)
+    assert len(t0) > 0
+    np.testing.assert_array_equal(t0, t1)
+    np.testing.assert_array_equal(v0, v1)
+
+
+def test_observations_track_the_motion(recording: Recording) -> None:
+    """Standing still reads ~0; driving forward reads ~0.5 m/s; later times are stamped."""
+    times, v = LOBackend("clutter").observe(recording, PAPER_CLEAR)
+    assert np.all(np.isin(times, recording.sensor_t))
+    still = times < SHORT.stationary_s
+    assert np.all(np.abs(v[still]) < 0.1)
+    cruise = (times > SHORT.stationary_s + 0.2) & (times < SHORT.stationary_s + SHORT.forward_s)
+    assert cruise.any()
+    assert np.median(v[cruise, 0]) == pytest.approx(SHORT.forward_speed, abs=0.05)
+
+
+def test_corner_parameters_never_crash(recording: Recording) -> None:
+    backend = LOBackend("clutter")
+    rng = np.random.default_rng(1)
+    for theta in rng.choice([-1.0, 1.0], size=(6, LO_SPACE.dim)):
+        times, v = backend.observe(recording, LO_SPACE.to_physical(theta))
+        assert times.shape == (len(v),) and np.isfinite(v).all()
+
+
+def test_bad_context_raises_a_clear_error() -> None:
+    with pytest.raises(ValueError, match="unknown LO context 'x'; choose clear or clutter"):
+        LOBackend("x")
+    with pytest.raises(ValueError, match="choose clear or clutter"):
+        make_backend("lo", "kitchen")
+
+
+def test_short_execution_through_the_odometry_system() -> None:
+    system = OdometrySystem(backend=LOBackend("clear"))
+    theta = LO_SPACE.to_theta(PAPER_CLEAR)
+    metrics = system.run(theta, 1, np.random.default_rng(2))
+    assert metrics.ape.shape == (1, 1)
+    assert np.isfinite(metrics.ape).all() and np.isfinite(metrics.sse).all()
+    assert metrics.n_obs[0, 0] > 50  # two lidars at 10 Hz over 6 s, nearly all accepted
+    assert metrics.sse[0, 0] < 0.05
