@@ -538,13 +538,12 @@ class Engine:
             raise SpecError("strategy", f"unknown strategy {spec.strategy!r}")
         objective = objectives.parse_objective(spec.objective)
         if objective.needs_ground_truth and not self._ground_truth_available(spec.system):
-            try:
-                objectives.require_ground_truth(objective, False)
-            except ValueError as exc:
-                raise SpecError(
-                    "objective",
-                    f"no registered {spec.system} agent has ground truth. {exc}",
-                ) from None
+            free = ", ".join(o.value for o in objectives.Objective if not o.needs_ground_truth)
+            raise SpecError(
+                "objective",
+                f"{objective.value!r} needs ground truth, but no registered {spec.system} agent "
+                f"has it; register one with ground truth, or choose one of {free}",
+            )
         return NewCampaign(
             name=spec.name, system=spec.system, context=context, objective=objective.value,
             strategy=spec.strategy, budget=spec.budget,

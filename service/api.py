@@ -1,0 +1,423 @@
+"""REST API of the server (FastAPI). Handlers are thin: they map HTTP to :class:`Engine` calls.
+
+``create_app(settings, engine=None, store=None, on_startup=..., on_shutdown=...)`` builds the app.
+Its lifespan starts the engine's worker, then runs the ``on_startup`` hooks (the Zenoh layer
+opens its session there, so Zenoh callbacks only ever see a running engine); at shutdown it runs
+the ``on_shutdown`` hooks first (no more Zenoh callbacks), then stops the worker and closes a
+store it created itself. A hook is ``hook(app)``, sync or async; ``app.state.engine`` and
+``app.state.settings`` are set before any hook runs.
+
+Errors: 422 for an invalid request (pydantic's shape, ``loc`` names the field), 404 for an unknown
+campaign or trial id, 409 for cancelling a finished campaign, 401 for a missing or wrong token
+when ``settings.api_token`` is set (every non-GET request needs ``Authorization: Bearer``).
+Anything else becomes a JSON 500 ``{"detail": "internal server error", ...}``; the validation
+in front of the engine exists so that no input can get there.
+
+Handlers are plain ``def``: they run in the thread pool, so database calls never block the
+event loop (nor do they ever run the tuner: that is the engine worker's job).
+"""
+
+from __future__ import annotations
+
+import inspect
+import logging
+import math
+import secrets
+from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
+from contextlib import asynccontextmanager
+from datetime import datetime
+from importlib import metadata
+from typing import Annotated, Any
+
+from fastapi import Depends, FastAPI, Path, Query, Request, status
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from pydantic import BaseModel
+
+from service.engine import (
+    AgentRow,
+    CampaignSpec,
+    CampaignView,
+    Conflict,
+    Engine,
+    NotFound,
+    SpecError,
+)
+from service.settings import Settings, get_settings
+from service.store import ExecutionRow, SqlStore, Store, TrialRow
+
+log = logging.getLogger(__name__)
+
+Hook = Callable[[FastAPI], Awaitable[None] | None]
+
+MAX_ID = 2**31 - 1  # ids are 32-bit INTEGER columns; larger path ids cannot exist
+CampaignId = Annotated[int, Path(ge=1, le=MAX_ID, description="campaign id")]
+TrialId = Annotated[int, Path(ge=1, le=MAX_ID, description="trial id")]
+
+_SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
+
+
+# -- response models ------------------------------------------------------------------------
+
+
+class ProgressOut(BaseModel):
+    trials_completed: int
+    budget: int
+    fraction: float
+    trials_dropped: int
+    trials_queued: int
+    trials_leased: int
+    executions_recorded: int
+    executions_total: int
+
+
+class BestOut(BaseModel):
+    trial_id: int
+    seq: int
+    theta: list[float]
+    params: dict[str, Any]
+    objective: str
+    value: float
+    metrics: dict[str, float | None]
+
+
+class CampaignOut(BaseModel):
+    id: int
+    name: str
+    system: str
+    model: str | None
+    context: str
+    objective: str
+    strategy: str
+    budget: int
+    executions_per_trial: int
+    parallel_trials: int
+    seed: int
+    status: str
+    error: str | None
+    created_at: datetime
+    updated_at: datetime
+    finished_at: datetime | None
+    progress: ProgressOut
+    best: BestOut | None
+
+
+class TrialOut(BaseModel):
+    id: int
+    campaign_id: int
+    seq: int
+    state: str
+    theta: list[float]
+    params: dict[str, Any]
+    objective_value: float | None
+    metrics: dict[str, float | None]
+    dropped: bool
+    executions_recorded: int
+    created_at: datetime
+    updated_at: datetime
+    completed_at: datetime | None
+
+
+class ExecutionOut(BaseModel):
+    index: int
+    trial_id: int
+    sse: float | None
+    ape: float | None
+    sol: float | None
+    aol: float | None
+    n_obs: int
+    agent: str
+    job_id: str | None
+    started_at: datetime | None
+    finished_at: datetime | None
+    recorded_at: datetime
+
+
+class AgentOut(BaseModel):
+    name: str
+    systems: list[str]
+    contexts: dict[str, list[str]]
+    has_ground_truth: bool
+    online: bool
+    first_seen: datetime
+    last_seen: datetime
+
+
+class HealthOut(BaseModel):
+    status: str
+    database: str
+    worker: str
+    version: str
+
+
+def _campaign_out(view: CampaignView) -> CampaignOut:
+    c, p, b = view.campaign, view.progress, view.best
+    return CampaignOut(
+        id=c.id, name=c.name, system=c.system, model=c.context if c.system == "sim" else None,
+        context=c.context, objective=c.objective, strategy=c.strategy, budget=c.budget,
+        executions_per_trial=c.executions_per_trial, parallel_trials=c.parallel_trials,
+        seed=c.seed, status=c.status, error=c.error, created_at=c.created_at,
+        updated_at=c.updated_at, finished_at=c.finished_at,
+        progress=ProgressOut(
+            trials_completed=p.trials_completed, budget=p.budget, fraction=p.fraction,
+            trials_dropped=p.trials_dropped, trials_queued=p.trials_queued,
+            trials_leased=p.trials_leased, executions_recorded=p.executions_recorded,
+            executions_total=p.executions_total,
+        ),
+        best=None if b is None else BestOut(
+            trial_id=b.trial_id, seq=b.seq, theta=b.theta, params=b.params,
+            objective=b.objective, value=b.value, metrics=b.metrics,
+        ),
+    )
+
+
+def _trial_out(t: TrialRow) -> TrialOut:
+    return TrialOut(
+        id=t.id, campaign_id=t.campaign_id, seq=t.seq, state=t.state, theta=t.theta,
+        params=t.params, objective_value=t.objective_value, metrics=t.metrics,
+        dropped=t.dropped, executions_recorded=t.executions_recorded, created_at=t.created_at,
+        updated_at=t.updated_at, completed_at=t.completed_at,
+    )
+
+
+def _execution_out(e: ExecutionRow) -> ExecutionOut:
+    return ExecutionOut(
+        index=e.index, trial_id=e.trial_id, sse=e.sse, ape=e.ape, sol=e.sol, aol=e.aol,
+        n_obs=e.n_obs, agent=e.agent, job_id=e.job_id, started_at=e.started_at,
+        finished_at=e.finished_at, recorded_at=e.recorded_at,
+    )
+
+
+def _agent_out(a: AgentRow) -> AgentOut:
+    caps = a.capabilities
+    return AgentOut(
+        name=a.name, systems=list(caps.systems),
+        contexts={k: list(v) for k, v in caps.contexts.items()},
+        has_ground_truth=a.has_ground_truth, online=a.online, first_seen=a.first_seen,
+        last_seen=a.last_seen,
+    )
+
+
+# -- errors ---------------------------------------------------------------------------------
+
+
+def _json_safe(value: Any) -> Any:
+    """Replace non-finite floats (JSON has none) so an error echoing its input can render."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return repr(value)
+    if isinstance(value, dict):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    return value
+
+
+def _install_error_handlers(app: FastAPI) -> None:
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(_: Request, exc: RequestValidationError) -> JSONResponse:
+        # Python's json accepts NaN/Infinity in request bodies; pydantic echoes the input in
+        # its errors, and Starlette refuses to render NaN, which would turn a 422 into a 500.
+        errors = _json_safe(jsonable_encoder(exc.errors()))
+        return JSONResponse({"detail": errors}, status_code=status.HTTP_422_UNPROCESSABLE_CONTENT)
+
+    @app.exception_handler(SpecError)
+    async def _spec(_: Request, exc: SpecError) -> JSONResponse:
+        detail = [{"type": "value_error", "loc": ["body", exc.field], "msg": exc.message}]
+        return JSONResponse({"detail": detail}, status_code=status.HTTP_422_UNPROCESSABLE_CONTENT)
+
+    @app.exception_handler(NotFound)
+    async def _not_found(_: Request, exc: NotFound) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, status_code=status.HTTP_404_NOT_FOUND)
+
+    @app.exception_handler(Conflict)
+    async def _conflict(_: Request, exc: Conflict) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, status_code=status.HTTP_409_CONFLICT)
+
+    @app.exception_handler(Exception)
+    async def _internal(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("unhandled error on %s %s", request.method, request.url.path)
+        return JSONResponse(
+            {"detail": "internal server error", "error": type(exc).__name__},
+            status_code=status.HTTP_500_INTERNAL_SERVER_ERROR,
+        )
+
+
+# -- auth -----------------------------------------------------------------------------------
+
+
+def _token_ok(settings: Settings, authorization: str | None) -> bool:
+    if settings.api_token is None:
+        return True
+    if not authorization:
+        return False
+    scheme, _, credentials = authorization.partition(" ")
+    if scheme.lower() != "bearer":
+        return False
+    # Constant-time comparison of bytes (compare_digest on str refuses non-ASCII).
+    expected = settings.api_token.get_secret_value().encode()
+    return secrets.compare_digest(credentials.strip().encode("utf-8", "replace"), expected)
+
+
+_bearer = HTTPBearer(auto_error=False, description="settings.api_token, for non-GET calls")
+
+
+def _document_bearer(
+    _: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+) -> None:
+    """Only puts the bearer scheme into the OpenAPI document; the middleware enforces it."""
+
+
+# -- app ------------------------------------------------------------------------------------
+
+
+def _hooks(hooks: Hook | Sequence[Hook] | None) -> list[Hook]:
+    if hooks is None:
+        return []
+    if callable(hooks):
+        return [hooks]
+    return list(hooks)
+
+
+async def _run_hook(hook: Hook, app: FastAPI) -> None:
+    result = hook(app)
+    if inspect.isawaitable(result):
+        await result
+
+
+def _version() -> str:
+    try:
+        return metadata.version("apetune")
+    except metadata.PackageNotFoundError:
+        return "0+unknown"
+
+
+def create_app(
+    settings: Settings | None = None,
+    engine: Engine | None = None,
+    store: Store | None = None,
+    *,
+    on_startup: Hook | Sequence[Hook] | None = None,
+    on_shutdown: Hook | Sequence[Hook] | None = None,
+    start_engine: bool = True,
+) -> FastAPI:
+    """The FastAPI app.
+
+    Without ``engine``, one is built on ``store`` (or on ``SqlStore(settings.database_url)``,
+    which creates the schema). A store built here is closed at shutdown; a passed-in engine or
+    store belongs to the caller. ``start_engine=False`` leaves the worker alone (for tools that
+    drive ``engine.step()`` themselves).
+    """
+    settings = settings or (engine.settings if engine is not None else get_settings())
+    own_store = False
+    if engine is None:
+        if store is None:
+            store = SqlStore(settings.database_url, busy_timeout_ms=settings.sqlite_busy_timeout_ms)
+            own_store = True
+        engine = Engine(store, settings)
+    elif store is not None and store is not engine.store:
+        raise ValueError("pass either an engine or a store, or the engine's own store")
+    startup, shutdown = _hooks(on_startup), _hooks(on_shutdown)
+    eng: Engine = engine
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        if start_engine:
+            eng.start()
+        try:
+            for hook in startup:
+                await _run_hook(hook, app)
+            yield
+        finally:
+            for hook in shutdown:
+                try:
+                    await _run_hook(hook, app)
+                except Exception:
+                    log.exception("shutdown hook %r failed", hook)
+            if start_engine:
+                eng.stop()
+            if own_store:
+                eng.store.close()
+
+    app = FastAPI(
+        title="APE Tuner",
+        version=_version(),
+        description="Tune perception parameters without ground truth: campaigns, trials, agents.",
+        lifespan=lifespan,
+    )
+    app.state.engine = eng
+    app.state.settings = settings
+    _install_error_handlers(app)
+
+    @app.middleware("http")
+    async def _require_token(request: Request, call_next: Callable[[Request], Any]) -> Any:
+        # A middleware rather than a dependency so that it answers before anything else,
+        # including the parsing of a malformed body, for every mutating call.
+        if request.method not in _SAFE_METHODS and not _token_ok(
+            settings, request.headers.get("authorization")
+        ):
+            return JSONResponse(
+                {"detail": "missing or invalid bearer token"},
+                status_code=status.HTTP_401_UNAUTHORIZED,
+                headers={"WWW-Authenticate": "Bearer"},
+            )
+        return await call_next(request)
+
+    mutating = [Depends(_document_bearer)]
+
+    @app.post("/api/campaigns", status_code=status.HTTP_201_CREATED, dependencies=mutating,
+              response_model=CampaignOut, tags=["campaigns"])
+    def create_campaign(spec: CampaignSpec) -> CampaignOut:
+        """Start a campaign; its trials are queued by the engine within a tick."""
+        return _campaign_out(eng.create_campaign(spec))
+
+    @app.get("/api/campaigns", response_model=list[CampaignOut], tags=["campaigns"])
+    def list_campaigns() -> list[CampaignOut]:
+        """All campaigns with progress (``best`` is only filled in the detail view)."""
+        return [_campaign_out(v) for v in eng.list_campaigns()]
+
+    @app.get("/api/campaigns/{campaign_id}", response_model=CampaignOut, tags=["campaigns"])
+    def get_campaign(campaign_id: CampaignId) -> CampaignOut:
+        """Status, progress and the best trial so far (θ, physical params, objective value)."""
+        return _campaign_out(eng.get_campaign(campaign_id))
+
+    @app.post("/api/campaigns/{campaign_id}/cancel", dependencies=mutating,
+              response_model=CampaignOut, tags=["campaigns"])
+    def cancel_campaign(campaign_id: CampaignId) -> CampaignOut:
+        """Cancel (idempotent); 409 if the campaign already completed or failed."""
+        return _campaign_out(eng.cancel_campaign(campaign_id))
+
+    @app.get("/api/campaigns/{campaign_id}/trials", response_model=list[TrialOut],
+             tags=["campaigns"])
+    def list_trials(
+        campaign_id: CampaignId,
+        offset: Annotated[int, Query(ge=0, le=MAX_ID)] = 0,
+        limit: Annotated[int | None, Query(ge=1, le=100_000)] = None,
+    ) -> list[TrialOut]:
+        """Trials by seq, with trial means once completed."""
+        return [_trial_out(t) for t in eng.list_trials(campaign_id, offset=offset, limit=limit)]
+
+    @app.get("/api/campaigns/{campaign_id}/trials/{trial_id}/executions",
+             response_model=list[ExecutionOut], tags=["campaigns"])
+    def list_executions(campaign_id: CampaignId, trial_id: TrialId) -> list[ExecutionOut]:
+        """Executions recorded for a trial, by index."""
+        return [_execution_out(e) for e in eng.list_executions(campaign_id, trial_id)]
+
+    @app.get("/api/agents", response_model=list[AgentOut], tags=["agents"])
+    def list_agents() -> list[AgentOut]:
+        """Agents seen by the server, online or not."""
+        return [_agent_out(a) for a in eng.list_agents()]
+
+    @app.get("/api/health", response_model=HealthOut, tags=["health"],
+             responses={503: {"model": HealthOut}})
+    def health() -> Any:
+        """200 when the database answers, else 503."""
+        h = eng.health()
+        ok = h["database"] == "ok"
+        body = HealthOut(status="ok" if ok else "degraded", version=app.version, **h)
+        if ok:
+            return body
+        return JSONResponse(body.model_dump(), status_code=status.HTTP_503_SERVICE_UNAVAILABLE)
+
+    return app

@@ -1,0 +1,302 @@
+"""Engine: campaigns driven end to end by an in-process agent loop with real simulated metrics."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from typing import TYPE_CHECKING
+
+import numpy as np
+import pytest
+
+import tuner.campaign
+from service.engine import (
+    SYSTEM_CONTEXTS,
+    AgentInfo,
+    CampaignSpec,
+    Engine,
+    ExecutionReport,
+    InvalidReport,
+    Job,
+    SpecError,
+    UnknownJob,
+    job_seed,
+)
+from service.settings import Settings
+from service.store import SqlStore
+
+if TYPE_CHECKING:
+    from tests.service.conftest import FakeClock
+
+RunExecution = Callable[..., dict[str, float]]
+
+
+def spec(**overrides: object) -> CampaignSpec:
+    values: dict[str, object] = dict(
+        name="loop", system="sim", model="DN", objective="ape", strategy="random", budget=4,
+        executions_per_trial=2, parallel_trials=2, seed=3,
+    )
+    values.update(overrides)
+    return CampaignSpec(**values)  # type: ignore[arg-type]
+
+
+def run_job(engine: Engine, job: Job, agent: str, run_execution: RunExecution) -> list[str]:
+    """What an agent does with a job: run each execution with its seed and report it."""
+    statuses = []
+    for index, seed in zip(job.executions, job.seeds, strict=True):
+        metrics = run_execution(job.context, job.theta, seed)
+        ack = engine.report_execution(
+            ExecutionReport(job.job_id, job.trial_id, index, metrics, agent)
+        )
+        statuses.append(ack.status)
+    return statuses
+
+
+def drive(engine: Engine, agent: AgentInfo, run_execution: RunExecution, campaign_id: int,
+          *, max_jobs: int | None = None) -> list[Job]:
+    """Step the engine and run jobs until the campaign ends (or ``max_jobs`` were run)."""
+    jobs: list[Job] = []
+    for _ in range(200):
+        engine.step()
+        if engine.get_campaign(campaign_id).campaign.status != "running" and jobs:
+            return jobs
+        job = engine.pull_job(agent)
+        if job is None:
+            continue
+        jobs.append(job)
+        assert run_job(engine, job, agent.name, run_execution) == ["recorded"] * len(job.seeds)
+        if max_jobs is not None and len(jobs) >= max_jobs:
+            return jobs
+    raise AssertionError("campaign did not finish")
+
+
+def test_in_process_campaign_completes_with_exact_executions(
+    engine: Engine, sim_agent: AgentInfo, run_execution: RunExecution
+) -> None:
+    view = engine.create_campaign(spec(budget=4, executions_per_trial=3, parallel_trials=2))
+    cid = view.campaign.id
+    assert view.campaign.status == "pending"
+    jobs = drive(engine, sim_agent, run_execution, cid)
+    final = engine.get_campaign(cid)
+    assert final.campaign.status == "completed"
+    assert final.progress.trials_completed == 4
+    assert final.progress.executions_recorded == 4 * 3 == final.progress.executions_total
+    trials = engine.list_trials(cid)
+    assert [t.seq for t in trials] == [1, 2, 3, 4]
+    assert all(t.state == "completed" and t.executions_recorded == 3 for t in trials)
+    for job in jobs:
+        seq = next(t.seq for t in trials if t.id == job.trial_id)
+        assert job.seeds == [job_seed(3, seq, i) for i in job.executions]
+    # The best trial is the one with the lowest trial-mean APE, with its physical params.
+    best = final.best
+    assert best is not None
+    lowest = min(trials, key=lambda t: t.metrics["ape"])
+    assert best.trial_id == lowest.id and best.value == lowest.metrics["ape"]
+    assert best.params == lowest.params and best.theta == lowest.theta
+    # Nothing is left to do: no job, no new trial.
+    engine.step()
+    assert engine.pull_job(sim_agent) is None
+    assert len(engine.list_trials(cid)) == 4
+
+
+def test_parallel_trials_in_flight(engine: Engine, sim_agent: AgentInfo) -> None:
+    cid = engine.create_campaign(spec(budget=5, parallel_trials=3)).campaign.id
+    engine.step()
+    engine.step()  # a second step must not add more: 3 are already in flight
+    assert [t.state for t in engine.list_trials(cid)] == ["queued"] * 3
+    jobs = [engine.pull_job(sim_agent) for _ in range(4)]
+    assert [j is not None for j in jobs] == [True, True, True, False]
+
+
+def test_restart_resumes_where_it_stopped(
+    db_url: str, settings: Settings, clock: FakeClock, sim_agent: AgentInfo,
+    run_execution: RunExecution,
+) -> None:
+    """A new engine on the same database finishes the campaign, re-running only what was lost,
+    and proposes exactly the θ an uninterrupted engine would have."""
+    first = Engine(SqlStore(db_url), settings, clock=clock)
+    reference = first.create_campaign(spec(budget=3, parallel_trials=1)).campaign
+    drive(first, sim_agent, run_execution, reference.id)
+    expected = [t.theta for t in first.list_trials(reference.id)]
+
+    cid = first.create_campaign(spec(budget=3, parallel_trials=1)).campaign.id
+    drive(first, sim_agent, run_execution, cid, max_jobs=1)
+    # The server dies while an agent runs the second trial: one execution reported, one not.
+    first.step()
+    crashed = first.pull_job(sim_agent)
+    assert crashed is not None
+    metrics = run_execution(crashed.context, crashed.theta, crashed.seeds[0])
+    first.report_execution(ExecutionReport(crashed.job_id, crashed.trial_id, 0, metrics,
+                                           sim_agent.name))
+    first.stop()
+    first.store.close()
+
+    second = Engine(SqlStore(db_url), settings, clock=clock)
+    try:
+        assert second.pull_job(sim_agent) is None  # still leased to the vanished agent
+        clock.advance(settings.lease_seconds + 1)
+        second.step()  # expires the lease
+        resumed = second.pull_job(sim_agent)
+        assert resumed is not None and resumed.trial_id == crashed.trial_id
+        assert resumed.executions == [1] and resumed.seeds == crashed.seeds[1:]
+        run_job(second, resumed, sim_agent.name, run_execution)
+        drive(second, sim_agent, run_execution, cid)
+        final = second.get_campaign(cid)
+        assert final.campaign.status == "completed"
+        assert final.progress.executions_recorded == 3 * 2
+        assert [t.theta for t in second.list_trials(cid)] == expected
+    finally:
+        second.store.close()
+
+
+def test_the_tuner_runs_only_on_the_worker_thread(
+    engine: Engine, sim_agent: AgentInfo, run_execution: RunExecution,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    threads: list[str] = []
+    real_ask = tuner.campaign.Campaign.ask
+
+    def spy(self: tuner.campaign.Campaign, n: int = 1) -> list[np.ndarray]:
+        threads.append(threading.current_thread().name)
+        return real_ask(self, n)
+
+    monkeypatch.setattr(tuner.campaign.Campaign, "ask", spy)
+    cid = engine.create_campaign(spec(budget=3, executions_per_trial=1)).campaign.id
+    engine.start()
+    done = threading.Event()
+    for _ in range(400):
+        job = engine.pull_job(sim_agent)
+        if job is not None:
+            run_job(engine, job, sim_agent.name, run_execution)
+        if engine.get_campaign(cid).campaign.status == "completed":
+            done.set()
+            break
+        done.wait(0.02)
+    engine.stop()
+    assert done.is_set()
+    assert threads and set(threads) == {"apetune-engine"}
+
+
+def test_report_validation(engine: Engine, sim_agent: AgentInfo) -> None:
+    engine.create_campaign(spec())
+    engine.step()
+    job = engine.pull_job(sim_agent)
+    assert job is not None
+    good = {"sse": 1.0, "ape": 1.0, "sol": 1.0, "aol": 1.0, "n_obs": 10}
+    with pytest.raises(UnknownJob):
+        engine.report_execution(ExecutionReport("x" * 32, job.trial_id, 0, good, "sim-1"))
+    with pytest.raises(InvalidReport, match="ape"):
+        engine.report_execution(ExecutionReport(job.job_id, job.trial_id, 0, {"n_obs": 1},
+                                                "sim-1"))
+    with pytest.raises(InvalidReport, match="index"):
+        engine.report_execution(ExecutionReport(job.job_id, job.trial_id, True, good, "sim-1"))
+    ack = engine.report_execution(ExecutionReport(job.job_id, job.trial_id, 0, good, "sim-1"))
+    assert ack.status == "recorded"
+    again = engine.report_execution(ExecutionReport(job.job_id, job.trial_id, 0, good, "sim-1"))
+    assert again.status == "duplicate"
+    assert engine.get_job(job.job_id).seeds == job.seeds
+
+
+def test_agent_lost_requeues_its_job(engine: Engine, sim_agent: AgentInfo) -> None:
+    engine.create_campaign(spec(parallel_trials=1))
+    engine.step()
+    job = engine.pull_job(sim_agent)
+    assert job is not None
+    assert engine.agent_lost(sim_agent.name) == 1
+    (agent,) = engine.list_agents()
+    assert not agent.online
+    other = AgentInfo("sim-2", ["sim"], {"sim": ["dn"]}, True)
+    again = engine.pull_job(other)
+    assert again is not None and again.trial_id == job.trial_id
+    assert again.seeds == job.seeds  # same executions, same seeds, whoever runs them
+
+
+def test_capability_matching_through_the_engine(engine: Engine) -> None:
+    engine.create_campaign(spec(model="dnr"))
+    engine.step()
+    assert engine.pull_job(AgentInfo("vo", ["vo"], {"vo": ["carpet"]})) is None
+    assert engine.pull_job(AgentInfo("dn", ["sim"], {"sim": ["DN", "DNRC"]})) is None
+    job = engine.pull_job(AgentInfo("dnr", ["SIM"], {"sim": ["dnr"]}))
+    assert job is not None and job.context == "DNR" and job.system == "sim"
+    with pytest.raises(ValueError, match="agent name"):
+        engine.pull_job(AgentInfo("", ["sim"]))
+    with pytest.raises(ValueError, match="control"):
+        engine.agent_seen(AgentInfo("bad\x00name", ["sim"]))
+
+
+def test_campaign_spec_validation(engine: Engine) -> None:
+    cases = {
+        "model": dict(model="DNX"),
+        "context": dict(system="vo", model=None, context="grass"),
+        "budget": dict(budget=engine.settings.max_budget + 1),
+        "executions_per_trial": dict(executions_per_trial=10_000),
+        "parallel_trials": dict(parallel_trials=10_000),
+    }
+    for field, overrides in cases.items():
+        with pytest.raises(SpecError) as info:
+            engine.create_campaign(spec(**overrides))
+        assert info.value.field == field
+    with pytest.raises(SpecError) as info:
+        engine.create_campaign(spec(system="lo", model="DN", context="clear"))
+    assert info.value.field == "model"
+    with pytest.raises(SpecError) as info:
+        engine.create_campaign(spec(model=None))
+    assert info.value.field == "model"
+    # sse needs an agent with ground truth for that system.
+    with pytest.raises(SpecError) as info:
+        engine.create_campaign(spec(objective="sse"))
+    assert info.value.field == "objective" and "ground truth" in info.value.message
+    engine.agent_seen(AgentInfo("vo-gt", ["vo"], {}, True))
+    engine.agent_seen(AgentInfo("sim-nogt", ["sim"], {}, False))
+    with pytest.raises(SpecError):
+        engine.create_campaign(spec(objective="sse"))
+    engine.agent_seen(AgentInfo("sim-gt", ["sim"], {}, True))
+    assert engine.create_campaign(spec(objective="sse")).campaign.objective == "sse"
+    lo = engine.create_campaign(spec(system="lo", model=None, context="Clutter"))
+    assert lo.campaign.context == "clutter"
+    assert engine.list_campaigns()[-1].campaign.id == lo.campaign.id
+
+
+def test_tuner_failure_marks_the_campaign_failed(
+    engine: Engine, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def boom(self: tuner.campaign.Campaign, n: int = 1) -> list[np.ndarray]:
+        raise RuntimeError("surrogate exploded")
+
+    monkeypatch.setattr(tuner.campaign.Campaign, "ask", boom)
+    cid = engine.create_campaign(spec()).campaign.id
+    engine.step()
+    c = engine.get_campaign(cid).campaign
+    assert c.status == "failed" and c.error == "RuntimeError: surrogate exploded"
+
+
+def test_cancel_stops_handing_out_jobs(engine: Engine, sim_agent: AgentInfo) -> None:
+    cid = engine.create_campaign(spec()).campaign.id
+    engine.step()
+    assert engine.cancel_campaign(cid).campaign.status == "cancelled"
+    engine.step()
+    assert engine.pull_job(sim_agent) is None
+    assert {t.state for t in engine.list_trials(cid)} == {"cancelled"}
+
+
+def test_gp_bo_campaign_runs(tmp_path, sim_agent: AgentInfo, run_execution: RunExecution) -> None:
+    # Only the strategy differs from the loop test above, so one backend is enough.
+    engine = Engine(SqlStore(f"sqlite:///{tmp_path / 'gp.db'}"), Settings())
+    cid = engine.create_campaign(
+        spec(strategy="gp-bo", budget=3, executions_per_trial=1, parallel_trials=1)
+    ).campaign.id
+    drive(engine, sim_agent, run_execution, cid)
+    assert engine.get_campaign(cid).campaign.status == "completed"
+
+
+def test_job_seeds_are_distinct_and_stable() -> None:
+    seeds = {job_seed(0, seq, i) for seq in range(1, 30) for i in range(10)}
+    assert len(seeds) == 290
+    assert job_seed(5, 2, 1) == job_seed(5, 2, 1) != job_seed(6, 2, 1)
+
+
+def test_system_contexts_match_perception() -> None:
+    vo = pytest.importorskip("perception.vo.textures")
+    lo = pytest.importorskip("perception.lo.rooms")
+    assert SYSTEM_CONTEXTS["vo"] == tuple(vo.CONTEXTS)
+    assert SYSTEM_CONTEXTS["lo"] == tuple(lo.CONTEXTS)
