@@ -36,9 +36,7 @@ def free_port() -> int:
 
 
 def client_session(port: int, config_file: Path | None = None) -> zenoh.Session:
-    conf = zenoh_config(
-        mode="client", connect=[f"tcp/127.0.0.1:{port}"], config_file=config_file
-    )
+    conf = zenoh_config(mode="client", connect=[f"tcp/127.0.0.1:{port}"], config_file=config_file)
     return zenoh.open(conf)
 
 
@@ -64,8 +62,13 @@ def pull(session: zenoh.Session, name: str = "sim-1") -> tuple[str, Any]:
 def result_for(job: wire.Job, index: int, agent: str = "sim-1") -> wire.ExecutionResult:
     now = datetime.now(UTC)
     return wire.ExecutionResult(
-        job_id=job.job_id, trial_id=job.trial_id, index=index, metrics=METRICS, agent=agent,
-        started_at=now, finished_at=now,
+        job_id=job.job_id,
+        trial_id=job.trial_id,
+        index=index,
+        metrics=METRICS,
+        agent=agent,
+        started_at=now,
+        finished_at=now,
     )
 
 
@@ -107,8 +110,9 @@ def queued(store: SqlStore, make_campaign) -> Callable[[int], int]:
 
     def make(n: int) -> int:
         c = store.create_campaign(make_campaign(budget=n))
-        store.add_trials(c.id, [([0.1 * k] * 6, {f"theta_{i}": 0.1 * k for i in range(1, 7)})
-                                for k in range(n)])
+        store.add_trials(
+            c.id, [([0.1 * k] * 6, {f"theta_{i}": 0.1 * k for i in range(1, 7)}) for k in range(n)]
+        )
         return c.id
 
     return make
@@ -227,7 +231,9 @@ def test_liveliness_registers_and_releases_agents(
         # and the trial goes back to the queue with only the missing execution.
         assert ask(robot, wire.RESULTS_REPORT, wire.encode(result_for(job, 0, "sim-9")))[0] == "ok"
         token.undeclare()
-        assert wait_for(lambda: not next(a for a in store.list_agents() if a.name == "sim-9").online)
+        assert wait_for(
+            lambda: not next(a for a in store.list_agents() if a.name == "sim-9").online
+        )
     finally:
         robot.close()
     kind, reply = pull(client, "sim-1")
@@ -297,15 +303,20 @@ def test_port_in_use_is_a_clear_error(engine: Engine, settings: Settings, port: 
         first.close()
 
 
-def test_user_password_auth(
-    engine: Engine, settings: Settings, port: int, tmp_path: Path
-) -> None:
+def test_user_password_auth(engine: Engine, settings: Settings, port: int, tmp_path: Path) -> None:
     users = tmp_path / "users.txt"
     users.write_text("robot:s3cret\n")
     server_conf = tmp_path / "server.json5"
     server_conf.write_text(
-        json.dumps({"transport": {"auth": {"usrpwd": {
-            "user": "server", "password": "x", "dictionary_file": str(users)}}}})
+        json.dumps(
+            {
+                "transport": {
+                    "auth": {
+                        "usrpwd": {"user": "server", "password": "x", "dictionary_file": str(users)}
+                    }
+                }
+            }
+        )
     )
     s = settings.model_copy(
         update={"zenoh_listen": [f"tcp/127.0.0.1:{port}"], "zenoh_config_file": server_conf}
@@ -315,7 +326,8 @@ def test_user_password_auth(
         p = tmp_path / f"agent-{password}.json5"
         p.write_text(
             "// JSON5: comments and unquoted keys are fine\n"
-            f'{{ transport: {{ auth: {{ usrpwd: {{ user: "robot", password: "{password}" }} }} }} }}'
+            "{ transport: { auth: { usrpwd: "
+            f'{{ user: "robot", password: "{password}" }} }} }} }}'
         )
         return p
 
@@ -343,7 +355,7 @@ def test_zenoh_config_turns_scouting_off_unless_the_file_has_it(tmp_path: Path) 
 
     mine = tmp_path / "zenoh.json5"
     mine.write_text(
-        '{ scouting: { multicast: { enabled: true } },\n'
+        "{ scouting: { multicast: { enabled: true } },\n"
         '  listen: { endpoints: ["tcp/127.0.0.1:9999"] } }'
     )
     conf = zenoh_config(mode="peer", listen=None, config_file=mine)

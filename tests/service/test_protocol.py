@@ -75,8 +75,12 @@ def test_bad_agent_names(name: str) -> None:
     with pytest.raises(wire.ProtocolError):
         wire.decode_job_request(
             json.dumps(
-                {"version": 1, "kind": "job_request", "agent": name, "capabilities":
-                 _caps().model_dump()}
+                {
+                    "version": 1,
+                    "kind": "job_request",
+                    "agent": name,
+                    "capabilities": _caps().model_dump(),
+                }
             )
         )
 
@@ -107,8 +111,7 @@ def test_timestamps_are_iso_utc() -> None:
 
 
 def test_nan_metrics_travel_as_null_and_come_back_as_nan() -> None:
-    res = _result(metrics={"sse": math.nan, "ape": 0.2, "sol": -1.0, "aol": math.inf,
-                           "n_obs": 0.0})
+    res = _result(metrics={"sse": math.nan, "ape": 0.2, "sol": -1.0, "aol": math.inf, "n_obs": 0.0})
     obj = json.loads(wire.encode(res))
     assert obj["metrics"] == {"sse": None, "ape": 0.2, "sol": -1.0, "aol": None, "n_obs": 0}
     floats = wire.decode_execution_result(wire.encode(res)).metrics.as_floats()
@@ -149,8 +152,11 @@ def test_unknown_fields_are_ignored() -> None:
         (b'{"version": 1}', "malformed", "kind"),
         (b'{"version": 1, "kind": "execution_result"}', "malformed", "kind"),
         (b'{"version": 1, "kind": "job_request"}', "malformed", "agent"),
-        (b'{"version": 1, "kind": "job_request", "agent": "a", "capabilities": {"systems": []}}',
-         "malformed", "capabilities"),
+        (
+            b'{"version": 1, "kind": "job_request", "agent": "a", "capabilities": {"systems": []}}',
+            "malformed",
+            "capabilities",
+        ),
     ],
 )
 def test_bad_job_requests(payload: bytes | None, code: str, fragment: str) -> None:
