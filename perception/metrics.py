@@ -9,7 +9,10 @@ For an execution of duration D on the filter clock ``t``:
   covariance ``S = H P⁻ Hᵀ + R``.
 * **AOL**: SOL divided by the number of observations (NaN when there are none).
 
-Integrals use the trapezoid rule. When ground truth lives on a coarser clock than the filter
+Integrals use the trapezoid rule. ``start`` restricts scoring to ``t >= start``: the systems
+score from the moment the robot starts to move, so the first second, in which it stands still
+"to initialize the AKF" (Sec. IV-D), is filtered but not scored (docs/METHOD.md says why this
+matters for SOL and AOL). When ground truth lives on a coarser clock than the filter
 (motion capture differentiated at 10 Hz), the estimate is taken at each truth time as the last
 filter output at or before it (what the robot would have reported then).
 
@@ -98,8 +101,22 @@ def compute_metrics(
     trace: FilterTrace,
     truth: np.ndarray | None = None,
     truth_t: np.ndarray | None = None,
+    start: float | None = None,
 ) -> ExecutionMetrics:
-    """All metrics of B executions from their filter ``trace`` and optional ground truth."""
+    """All metrics of B executions from their filter ``trace`` and optional ground truth.
+
+    ``start`` (s) scores only ``t >= start``: the AKF's initialisation period (Sec. IV-D, the
+    robot stands still for 1 s "to initialize the AKF") is filtered but not scored.
+    """
+    if start is not None and start > t[0]:
+        keep = t >= start - 1e-9
+        trace = FilterTrace(trace.x[:, keep], trace.p_trace[:, keep], trace.loglik[:, keep])
+        t = t[keep]
+        if truth is not None and truth_t is None:
+            truth = truth[:, keep]
+        elif truth is not None:
+            tkeep = truth_t >= start - 1e-9
+            truth, truth_t = truth[:, tkeep], truth_t[tkeep]
     has_obs = np.isfinite(trace.loglik)
     n_obs = has_obs.sum(axis=1)
     sol = np.where(has_obs, trace.loglik, 0.0).sum(axis=1)

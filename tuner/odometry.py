@@ -69,8 +69,10 @@ def evaluate_recordings(
     recordings: list[Recording],
     params: dict[str, int | float],
     akf: AKFConfig,
+    start: float | None = None,
 ) -> ExecutionMetrics:
-    """Metrics (N,) of replaying ``recordings`` through ``backend`` with ``params``."""
+    """Metrics (N,) of replaying ``recordings`` through ``backend`` with ``params``, scored
+    from ``start`` seconds on (the end of the AKF's standing-still initialisation)."""
     t = np.arange(int(np.floor(max(r.duration for r in recordings) / akf.dt)) + 1) * akf.dt
     dense = [observations_on_clock(*backend.observe(r, params), t) for r in recordings]
     obs = np.stack([d[0] for d in dense])
@@ -82,9 +84,9 @@ def evaluate_recordings(
         if rec.has_ground_truth:
             tv, v = body_velocity_from_poses(rec.mocap_t, rec.mocap_pose)
             keep = tv <= t[-1]
-            out.append(compute_metrics(t, sub, v[None, keep], tv[keep]))
+            out.append(compute_metrics(t, sub, v[None, keep], tv[keep], start=start))
         else:
-            out.append(compute_metrics(t, sub))
+            out.append(compute_metrics(t, sub, start=start))
     return ExecutionMetrics.stack(out)
 
 
@@ -96,6 +98,8 @@ class OdometrySystem(System):
     akf: AKFConfig = field(default_factory=AKFConfig)
     recordings: list[Recording] | None = None
     profile: MotionProfile = field(default_factory=MotionProfile)
+    #: score from this time (s); None: from the end of the standing-still initialisation
+    score_from: float | None = None
 
     def __post_init__(self) -> None:
         self.name = self.backend.kind
@@ -126,7 +130,12 @@ class OdometrySystem(System):
         parts = []
         for k, theta in enumerate(thetas):
             params = self.space.to_physical(theta)
-            parts.append(evaluate_recordings(self.backend, recs, params, self.akf))
+            parts.append(
+                evaluate_recordings(
+                    self.backend, recs, params, self.akf,
+                    start=self.profile.stationary_s if self.score_from is None else self.score_from,
+                )
+            )
             if progress is not None:
                 progress((k + 1) * executions, len(thetas) * executions)
         return ExecutionMetrics.stack(parts).reshape(len(thetas), executions)

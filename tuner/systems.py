@@ -58,6 +58,8 @@ class SimSystem(System):
     robot: SimRobot | None = None
     #: executions filtered together; bounds memory at about 100 MB per chunk
     chunk: int = 1400
+    #: score from this time (s); None: from the end of the standing-still initialisation
+    score_from: float | None = None
 
     name = "sim"
     space = SIM_SPACE
@@ -83,7 +85,8 @@ class SimSystem(System):
         for start in range(0, len(flat), self.chunk):
             data = self.robot.simulate(flat[start : start + self.chunk], rng)
             trace = run_akf(data.obs, data.mask, self.akf)
-            parts.append(compute_metrics(data.t, trace, data.truth))
+            start = self.robot.profile.stationary_s if self.score_from is None else self.score_from
+            parts.append(compute_metrics(data.t, trace, data.truth, start=start))
             if progress is not None:
                 progress(min(start + self.chunk, len(flat)), len(flat))
         return ExecutionMetrics.stack(parts).reshape(len(thetas), executions)

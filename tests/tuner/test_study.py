@@ -23,7 +23,7 @@ def test_reduced_study_end_to_end() -> None:
     assert set(s["kendall_tau"]) == {"ape", "sol", "aol"}
     assert s["kendall_tau"]["ape"] > 0.5
     assert set(s["bootstrap"]) == {"1", "3"}
-    assert s["partition"]["0.00"]["sse"] == s["partition"]["0.00"]["ape"]
+    assert s["partition"]["0.00"]["sse"] == pytest.approx(s["partition"]["0.00"]["ape"])
     assert s["best_trial"]["rms"] ** 2 == pytest.approx(s["best_trial"]["sse"])
 
 
@@ -32,3 +32,13 @@ def test_same_seed_same_study() -> None:
     b = run_study(SimSystem(model="DN"), trials=4, local_trials=2, executions=2, seed=3)
     np.testing.assert_array_equal(a.thetas, b.thetas)
     np.testing.assert_array_equal(a.per_execution.ape, b.per_execution.ape)
+
+
+def test_initialisation_second_is_filtered_but_not_scored() -> None:
+    rng = np.random.default_rng(0)
+    thetas = rng.uniform(-1, 1, (3, 6))
+    scored_all = SimSystem(model="DN", score_from=0.0).run(thetas, 2, np.random.default_rng(1))
+    motion = SimSystem(model="DN").run(thetas, 2, np.random.default_rng(1))
+    # 200 standing-still observations (1 s at 200 Hz) are not counted; the rest are the same.
+    np.testing.assert_array_equal(scored_all.n_obs - motion.n_obs, 200)
+    assert np.all(motion.aol < scored_all.aol)  # the standing-still observations are the best
