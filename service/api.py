@@ -34,7 +34,7 @@ from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
-from pydantic import BaseModel
+from pydantic import BaseModel, SecretStr
 
 from service.engine import (
     AgentRow,
@@ -248,7 +248,8 @@ def _install_error_handlers(app: FastAPI) -> None:
 
 
 def _token_ok(settings: Settings, authorization: str | None) -> bool:
-    if settings.api_token is None:
+    token = settings.api_token
+    if token is None:
         return True
     if not authorization:
         return False
@@ -256,7 +257,8 @@ def _token_ok(settings: Settings, authorization: str | None) -> bool:
     if scheme.lower() != "bearer":
         return False
     # Constant-time comparison of bytes (compare_digest on str refuses non-ASCII).
-    expected = settings.api_token.get_secret_value().encode()
+    # (A plain str gets here when settings were copied without validation.)
+    expected = (token.get_secret_value() if isinstance(token, SecretStr) else str(token)).encode()
     return secrets.compare_digest(credentials.strip().encode("utf-8", "replace"), expected)
 
 

@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import importlib.util
+import sys
 import threading
 from collections.abc import Callable
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
 
+import perception.params
 import tuner.campaign
 from service.engine import (
     SYSTEM_CONTEXTS,
@@ -296,7 +300,19 @@ def test_job_seeds_are_distinct_and_stable() -> None:
 
 
 def test_system_contexts_match_perception() -> None:
-    vo = pytest.importorskip("perception.vo.textures")
-    lo = pytest.importorskip("perception.lo.rooms")
-    assert SYSTEM_CONTEXTS["vo"] == tuple(vo.CONTEXTS)
-    assert SYSTEM_CONTEXTS["lo"] == tuple(lo.CONTEXTS)
+    # Loaded from their files: under pytest, tests/perception (a namespace directory on
+    # sys.path) can shadow the perception.vo / perception.lo subpackages.
+    root = Path(perception.params.__file__).parent
+    for system, rel in (("vo", "vo/textures.py"), ("lo", "lo/rooms.py")):
+        path = root / rel
+        if not path.exists():
+            pytest.skip(f"{path} not present")
+        spec_ = importlib.util.spec_from_file_location(f"_ctx_{system}", path)
+        assert spec_ is not None and spec_.loader is not None
+        module = importlib.util.module_from_spec(spec_)
+        sys.modules[spec_.name] = module  # dataclasses look their module up there
+        try:
+            spec_.loader.exec_module(module)
+        finally:
+            del sys.modules[spec_.name]
+        assert SYSTEM_CONTEXTS[system] == tuple(module.CONTEXTS)
