@@ -305,11 +305,20 @@ class Agent:
         payload = wire.encode(result)
         delay = self.options.backoff_min
         give_up_at: float | None = None
+        attempt = 0
         while True:
+            attempt += 1
             kind, body = self._query(self.keys.results_report, payload, self.options.report_timeout)
             if kind == "ok":
                 try:
                     ack = wire.decode_result_ack(body)  # type: ignore[arg-type]
+                    if attempt > 1:
+                        log.info(
+                            "report %s/%s acknowledged after %d attempts",
+                            result.trial_id,
+                            result.index,
+                            attempt,
+                        )
                 except wire.ProtocolError as exc:
                     log.error("bad ack from server: %s", exc)
                     self._count_error(exc.code)
@@ -335,12 +344,13 @@ class Agent:
                 log.warning(
                     "report %s/%s: %s, retrying", result.trial_id, result.index, error.message
                 )
-            elif self.stats.report_retries == 0 or delay >= self.options.backoff_max:
+            elif attempt == 1 or attempt % 10 == 0:  # an outage is one line, not one per retry
                 log.warning(
-                    "report %s/%s not acknowledged (%s); retrying",
+                    "report %s/%s not acknowledged (%s); retrying (attempt %d)",
                     result.trial_id,
                     result.index,
                     body,
+                    attempt,
                 )
             if self.stopping:
                 give_up_at = give_up_at or time.monotonic() + self.options.stop_grace

@@ -1,0 +1,512 @@
+"""End to end: a real server process, real agent processes, Zenoh over loopback, a real database.
+
+Every test starts ``python -m service.cli server`` on free 127.0.0.1 ports (HTTP and Zenoh,
+scouting off) and agents with ``python -m service.cli agent``, drives a campaign through the
+REST API and checks the database directly: exactly ``budget × executions_per_trial``
+executions, one per (trial, index). Crashes are real ``kill -9``. Leases are 3 s and engine
+ticks 0.1 s (environment), so a test takes seconds, not minutes.
+
+PostgreSQL runs use a fresh schema on ``APETUNE_TEST_POSTGRES_URL`` (default
+``postgresql+psycopg://postgres@127.0.0.1:5432/test``), dropped afterwards; they skip when the
+server is unreachable.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import uuid
+from collections import Counter
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+import zenoh
+from sqlalchemy import create_engine, make_url, text
+
+from service import protocol as wire
+from service.dispatch import zenoh_config
+
+pytestmark = pytest.mark.slow
+
+REPO = Path(__file__).resolve().parents[2]
+POSTGRES_URL = os.environ.get(
+    "APETUNE_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test"
+)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(predicate: Callable[[], Any], timeout: float, what: str, poll: float = 0.05) -> Any:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(poll)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+@dataclass
+class Proc:
+    name: str
+    popen: subprocess.Popen
+    log: Path
+
+    def text(self) -> str:
+        return self.log.read_text(errors="replace") if self.log.exists() else ""
+
+
+class Fleet:
+    """One server and its agents, all subprocesses; ``close()`` stops them with SIGTERM."""
+
+    def __init__(self, tmp_path: Path, db_url: str) -> None:
+        self.tmp = tmp_path
+        self.db_url = db_url
+        self.http_port = free_port()
+        self.zenoh_port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.zenoh_port}"
+        self.base = f"http://127.0.0.1:{self.http_port}"
+        self.env = {
+            **os.environ,
+            "PYTHONPATH": str(REPO),
+            "APETUNE_DATABASE_URL": db_url,
+            "APETUNE_LEASE_SECONDS": "3",
+            "APETUNE_ENGINE_TICK_SECONDS": "0.1",
+            "APETUNE_AGENT_BACKOFF_MIN_SECONDS": "0.1",
+            "APETUNE_AGENT_BACKOFF_MAX_SECONDS": "0.5",
+        }
+        self.env.pop("APETUNE_API_TOKEN", None)
+        self.server: Proc | None = None
+        self.agents: dict[str, Proc] = {}
+        self.finished: list[Proc] = []  # stopped or killed, kept for their logs
+        self._db = create_engine(db_url)
+        self._count = 0
+
+    # -- processes ---------------------------------------------------------------------------
+
+    def _spawn(self, name: str, args: list[str]) -> Proc:
+        self._count += 1
+        log = self.tmp / f"{self._count:02d}-{name}.log"
+        with log.open("w") as out:
+            popen = subprocess.Popen(
+                [sys.executable, "-m", "service.cli", *args],
+                cwd=REPO,
+                env=self.env,
+                stdout=out,
+                stderr=subprocess.STDOUT,
+            )
+        return Proc(name, popen, log)
+
+    def start_server(self, *extra: str) -> Proc:
+        assert self.server is None
+        self.server = self._spawn(
+            "server",
+            [
+                "server",
+                "--http",
+                f"127.0.0.1:{self.http_port}",
+                "--zenoh",
+                self.endpoint,
+                *extra,
+            ],
+        )
+
+        def healthy() -> bool:
+            if self.server.popen.poll() is not None:
+                raise AssertionError(f"server exited:\n{self.server.text()}")
+            try:
+                return httpx.get(f"{self.base}/api/health", timeout=1).status_code == 200
+            except httpx.HTTPError:
+                return False
+
+        wait_for(healthy, 30, "the server to answer /api/health")
+        return self.server
+
+    def kill_server(self) -> None:
+        assert self.server is not None
+        self.server.popen.send_signal(signal.SIGKILL)
+        self.server.popen.wait(10)
+        self.finished.append(self.server)
+        self.server = None
+
+    def start_agent(self, name: str, *args: str) -> Proc:
+        args = args or ("--robot", "sim", "--model", "DN")
+        proc = self._spawn(
+            name,
+            ["agent", "--name", name, "--connect", self.endpoint, "--max-backoff", "0.5", *args],
+        )
+        self.agents[name] = proc
+        return proc
+
+    def kill_agent(self, name: str) -> None:
+        proc = self.agents.pop(name)
+        proc.popen.send_signal(signal.SIGKILL)
+        proc.popen.wait(10)
+        self.finished.append(proc)
+
+    def wait_online(self, *names: str, timeout: float = 40) -> None:
+        def online() -> bool:
+            for p in self.agents.values():
+                if p.popen.poll() is not None:
+                    raise AssertionError(f"agent {p.name} exited:\n{p.text()}")
+            agents = {a["name"]: a for a in self.get("/api/agents")}
+            return all(n in agents and agents[n]["online"] for n in names)
+
+        wait_for(online, timeout, f"agents {names} to be online", poll=0.1)
+
+    def close(self) -> dict[str, int]:
+        """SIGTERM everything still running; returns exit codes by process name."""
+        codes: dict[str, int] = {}
+        procs = list(self.agents.values()) + ([self.server] if self.server else [])
+        for p in procs:
+            if p.popen.poll() is None:
+                p.popen.send_signal(signal.SIGTERM)
+        for p in procs:
+            try:
+                codes[p.name] = p.popen.wait(20)
+            except subprocess.TimeoutExpired:
+                p.popen.kill()
+                codes[p.name] = -9
+            self.finished.append(p)
+        self.agents.clear()
+        self.server = None
+        self._db.dispose()
+        return codes
+
+    def finish(self) -> None:
+        """Stop everything with SIGTERM and check it went cleanly: exit 0, the server closed its
+        Zenoh session, and no log mentions a locked database or a traceback."""
+        codes = self.close()
+        logs = self.logs()
+        assert all(code == 0 for code in codes.values()), (codes, logs[-4000:])
+        assert "database is locked" not in logs
+        assert "Traceback" not in logs, logs[-4000:]
+        servers = [p for p in self.finished if p.name == "server"]
+        assert "zenoh session closed" in servers[-1].text()
+
+    def logs(self) -> str:
+        return "\n".join(f"===== {p.log.name}\n{p.text()}" for p in self.finished)
+
+    # -- REST ----------------------------------------------------------------------------------
+
+    def get(self, path: str) -> Any:
+        r = httpx.get(self.base + path, timeout=10)
+        r.raise_for_status()
+        return r.json()
+
+    def create_campaign(self, **spec: Any) -> int:
+        body = {
+            "name": "e2e",
+            "system": "sim",
+            "model": "DN",
+            "objective": "ape",
+            "strategy": "random",
+            "seed": 1,
+            **spec,
+        }
+        r = httpx.post(f"{self.base}/api/campaigns", json=body, timeout=10)
+        assert r.status_code == 201, r.text
+        return r.json()["id"]
+
+    def wait_completed(self, cid: int, timeout: float = 45) -> dict[str, Any]:
+        def done() -> dict[str, Any] | None:
+            c = self.get(f"/api/campaigns/{cid}")
+            assert c["status"] not in ("failed", "cancelled"), c
+            return c if c["status"] == "completed" else None
+
+        return wait_for(done, timeout, f"campaign {cid} to complete", poll=0.2)
+
+    # -- database ----------------------------------------------------------------------------
+
+    def sql(self, query: str, **params: Any) -> list[tuple]:
+        with self._db.connect() as conn:
+            return [tuple(r) for r in conn.execute(text(query), params)]
+
+    def executions(self, cid: int) -> list[tuple[int, int, str]]:
+        """(trial_id, index, agent) of every stored execution of the campaign."""
+        return self.sql(
+            "SELECT e.trial_id, e.exec_index, e.agent FROM executions e "
+            "JOIN trials t ON t.id = e.trial_id WHERE t.campaign_id = :cid",
+            cid=cid,
+        )
+
+    def assert_exact(self, cid: int, budget: int, per_trial: int) -> list[tuple[int, int, str]]:
+        """Exactly budget × per_trial executions, each trial complete with indexes 0..N-1."""
+        rows = self.executions(cid)
+        assert len(rows) == budget * per_trial
+        assert len({(t, i) for t, i, _ in rows}) == len(rows), "duplicate executions"
+        by_trial: dict[int, list[int]] = {}
+        for t, i, _ in rows:
+            by_trial.setdefault(t, []).append(i)
+        assert len(by_trial) == budget
+        assert all(sorted(v) == list(range(per_trial)) for v in by_trial.values())
+        states = self.sql(
+            "SELECT state, count(*) FROM trials WHERE campaign_id = :c GROUP BY state", c=cid
+        )
+        assert dict(states) == {"completed": budget}
+        return rows
+
+
+def _postgres_schema_url() -> Iterator[str]:
+    try:
+        admin = create_engine(
+            POSTGRES_URL, isolation_level="AUTOCOMMIT", connect_args={"connect_timeout": 3}
+        )
+        with admin.connect() as conn:
+            conn.execute(text("SELECT 1"))
+    except Exception as exc:
+        pytest.skip(f"PostgreSQL unreachable at {POSTGRES_URL}: {type(exc).__name__}")
+    schema = f"apetune_e2e_{uuid.uuid4().hex[:10]}"
+    with admin.connect() as conn:
+        conn.execute(text(f'CREATE SCHEMA "{schema}"'))
+    url = make_url(POSTGRES_URL).update_query_dict({"options": f"-csearch_path={schema}"})
+    try:
+        yield url.render_as_string(hide_password=False)
+    finally:
+        with admin.connect() as conn:
+            conn.execute(text("SET lock_timeout = '10s'"))
+            conn.execute(text(f'DROP SCHEMA "{schema}" CASCADE'))
+        admin.dispose()
+
+
+@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
+def any_db(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
+    if request.param == "sqlite":
+        yield f"sqlite:///{tmp_path / 'fleet.db'}"
+    else:
+        yield from _postgres_schema_url()
+
+
+@pytest.fixture
+def sqlite_db(tmp_path: Path) -> str:
+    return f"sqlite:///{tmp_path / 'fleet.db'}"
+
+
+def _fleet(tmp_path: Path, db_url: str) -> Iterator[Fleet]:
+    fleet = Fleet(tmp_path, db_url)
+    try:
+        yield fleet
+    finally:
+        fleet.close()
+        (tmp_path / "all.log").write_text(fleet.logs())
+
+
+@pytest.fixture
+def fleet(tmp_path: Path, sqlite_db: str) -> Iterator[Fleet]:
+    yield from _fleet(tmp_path, sqlite_db)
+
+
+@pytest.fixture
+def fleet_any(tmp_path: Path, any_db: str) -> Iterator[Fleet]:
+    yield from _fleet(tmp_path, any_db)
+
+
+# -- the tests --------------------------------------------------------------------------------
+
+
+def test_two_agents_finish_a_campaign(fleet_any: Fleet) -> None:
+    fleet = fleet_any
+    fleet.start_server()
+    fleet.start_agent("sim-a")
+    fleet.start_agent("sim-b")
+    fleet.wait_online("sim-a", "sim-b")
+    cid = fleet.create_campaign(
+        strategy="gp-bo", budget=4, executions_per_trial=2, parallel_trials=2
+    )
+    campaign = fleet.wait_completed(cid)
+    assert campaign["progress"]["executions_recorded"] == 8
+    assert campaign["best"] is not None and campaign["best"]["objective"] == "ape"
+    rows = fleet.assert_exact(cid, budget=4, per_trial=2)
+    assert {a for _, _, a in rows} == {"sim-a", "sim-b"}  # both did work
+    # One lease per trial: nothing expired, nothing was handed out twice.
+    assert all(
+        n == 1 for _, n in fleet.sql("SELECT trial_id, count(*) FROM leases GROUP BY trial_id")
+    )
+    fleet.finish()
+
+
+def test_agent_killed_mid_trial(fleet: Fleet) -> None:
+    fleet.start_server()
+    fleet.start_agent("victim")
+    fleet.wait_online("victim")
+    cid = fleet.create_campaign(budget=3, executions_per_trial=3, parallel_trials=1)
+
+    def victim_mid_trial() -> int | None:
+        per_trial = Counter(t for t, _, a in fleet.executions(cid) if a == "victim")
+        done = {t for (t,) in fleet.sql("SELECT id FROM trials WHERE state = 'completed'")}
+        return next((t for t, n in per_trial.items() if n == 1 and t not in done), None)
+
+    trial = wait_for(victim_mid_trial, 40, "the victim to report 1 of 3 executions", poll=0.01)
+    fleet.kill_agent("victim")
+    fleet.start_agent("rescuer")
+    campaign = fleet.wait_completed(cid)
+    assert campaign["progress"]["executions_recorded"] == 9
+    rows = fleet.assert_exact(cid, budget=3, per_trial=3)
+    agents_of_trial = Counter(a for t, _, a in rows if t == trial)
+    # The victim's execution was kept; only the missing ones were re-run, by the rescuer.
+    assert agents_of_trial["rescuer"] >= 1 and 1 <= agents_of_trial["victim"] <= 2
+    ended = dict(
+        fleet.sql(
+            "SELECT end_reason, count(*) FROM leases WHERE trial_id = :t GROUP BY end_reason",
+            t=trial,
+        )
+    )
+    assert ended.get("released", 0) + ended.get("expired", 0) == 1
+    fleet.finish()
+
+
+def test_server_killed_mid_campaign_resumes(fleet: Fleet) -> None:
+    fleet.start_server()
+    fleet.start_agent("sim-a")
+    fleet.start_agent("sim-b")
+    fleet.wait_online("sim-a", "sim-b")
+    cid = fleet.create_campaign(budget=6, executions_per_trial=2, parallel_trials=2)
+    wait_for(lambda: 3 <= len(fleet.executions(cid)) < 10, 40, "a campaign under way", poll=0.02)
+    fleet.kill_server()
+    before = len(fleet.executions(cid))
+    time.sleep(1.5)  # agents keep running executions and retry their reports meanwhile
+    fleet.start_server()
+    campaign = fleet.wait_completed(cid)
+    assert campaign["progress"]["executions_recorded"] == 12
+    fleet.assert_exact(cid, budget=6, per_trial=2)
+    assert before < 12
+    agent_logs = "".join(p.text() for p in fleet.agents.values())
+    assert "not acknowledged" in agent_logs or "server unavailable" in agent_logs
+    fleet.finish()
+
+
+def test_eight_agents_never_share_a_trial(fleet_any: Fleet) -> None:
+    fleet = fleet_any
+    fleet.start_server()
+    names = [f"bench-{i}" for i in range(8)]
+    for name in names:
+        # Instant fake executions: the server and its database are the bottleneck here.
+        fleet.start_agent(name, "--robot", "trivial")
+    fleet.wait_online(*names)
+    cid = fleet.create_campaign(budget=40, executions_per_trial=3, parallel_trials=16)
+    fleet.wait_completed(cid)
+    rows = fleet.assert_exact(cid, budget=40, per_trial=3)
+    leases = fleet.sql("SELECT trial_id, count(*) FROM leases GROUP BY trial_id")
+    assert len(leases) == 40 and all(n == 1 for _, n in leases), "a trial was leased twice"
+    # Every trial was run by exactly one agent, and the work was spread over the fleet.
+    by_trial: dict[int, set[str]] = {}
+    for t, _, a in rows:
+        by_trial.setdefault(t, set()).add(a)
+    assert all(len(a) == 1 for a in by_trial.values())
+    assert len({a for _, _, a in rows}) >= 4
+    fleet.finish()
+
+
+def test_bad_payloads_get_errors_while_the_fleet_works(fleet: Fleet) -> None:
+    fleet.start_server()
+    fleet.start_agent("sim-a")
+    fleet.wait_online("sim-a")
+    cid = fleet.create_campaign(budget=2, executions_per_trial=2, parallel_trials=1)
+    session = zenoh.open(zenoh_config(mode="client", connect=[fleet.endpoint]))
+    try:
+        bad = [
+            (wire.JOBS_PULL, b"\x00\x01 not json", "malformed"),
+            (wire.JOBS_PULL, b'{"version": 7, "kind": "job_request"}', "unsupported_version"),
+            (wire.RESULTS_REPORT, b"{}", "malformed"),
+            (
+                wire.RESULTS_REPORT,
+                json.dumps(
+                    {
+                        "version": 1,
+                        "kind": "execution_result",
+                        "job_id": "nope",
+                        "trial_id": "1",
+                        "index": 0,
+                        "agent": "x",
+                        "metrics": {"ape": 1, "sol": 1, "n_obs": 1},
+                        "started_at": "2026-01-01T00:00:00Z",
+                        "finished_at": "2026-01-01T00:00:01Z",
+                    }
+                ).encode(),
+                "unknown_job",
+            ),
+            (wire.RESULTS_REPORT, b'{"version": 2}', "unsupported_version"),
+        ]
+        for _ in range(3):
+            for key, payload, code in bad:
+                replies = list(session.get(key, payload=payload, timeout=5))
+                assert len(replies) == 1 and replies[0].err is not None, (key, payload)
+                assert wire.decode_error_reply(bytes(replies[0].err.payload)).code == code
+        fleet.wait_completed(cid)
+    finally:
+        session.close()
+    fleet.assert_exact(cid, budget=2, per_trial=2)
+    assert fleet.get("/api/health")["status"] == "ok"
+    fleet.finish()
+
+
+def test_zenoh_user_password(fleet: Fleet, tmp_path: Path) -> None:
+    users = tmp_path / "users.txt"
+    users.write_text("robot:right-password\n")
+    server_conf = tmp_path / "server.json5"
+    server_conf.write_text(
+        json.dumps(
+            {
+                "transport": {
+                    "auth": {
+                        "usrpwd": {
+                            "user": "server",
+                            "password": "server-secret",
+                            "dictionary_file": str(users),
+                        }
+                    }
+                }
+            }
+        )
+    )
+
+    def agent_conf(password: str) -> Path:
+        path = tmp_path / f"agent-{password}.json5"
+        path.write_text(
+            json.dumps({"transport": {"auth": {"usrpwd": {"user": "robot", "password": password}}}})
+        )
+        return path
+
+    fleet.start_server("--zenoh-config", str(server_conf))
+    fleet.start_agent(
+        "trusted",
+        "--robot",
+        "sim",
+        "--model",
+        "DN",
+        "--zenoh-config",
+        str(agent_conf("right-password")),
+    )
+    intruder = fleet.start_agent(
+        "intruder",
+        "--robot",
+        "trivial",
+        "--connect-timeout",
+        "3",
+        "--zenoh-config",
+        str(agent_conf("wrong-password")),
+    )
+    fleet.wait_online("trusted")
+    cid = fleet.create_campaign(budget=2, executions_per_trial=2, parallel_trials=1)
+    fleet.wait_completed(cid)
+    rows = fleet.assert_exact(cid, budget=2, per_trial=2)
+    assert {a for _, _, a in rows} == {"trusted"}
+    assert intruder.popen.wait(15) == 1
+    fleet.agents.pop("intruder")
+    fleet.finished.append(intruder)
+    assert "cannot connect" in intruder.text() and "user/password" in intruder.text()
+    assert "intruder" not in {a["name"] for a in fleet.get("/api/agents")}
+    fleet.finish()
