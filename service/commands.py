@@ -160,7 +160,10 @@ def agent(
     ] = None,
     max_backoff: Annotated[
         float | None,
-        typer.Option(help="cap in seconds of the wait between empty pulls and report retries"),
+        typer.Option(
+            help="cap in seconds of the wait between empty pulls and report retries "
+            "[default: APETUNE_AGENT_BACKOFF_MAX_SECONDS or 5]"
+        ),
     ] = None,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="debug logging")] = False,
 ) -> None:
@@ -180,7 +183,7 @@ def agent(
         settings = Settings()
         contexts = _agent_contexts(robot, model, context)
         backend = _backend(robot, contexts, ground_truth)
-        backoff_max = settings.agent_backoff_max_seconds if max_backoff is None else max_backoff
+        backoff_max = max_backoff if max_backoff is not None else _default_backoff_max(settings)
         options = AgentOptions(
             name=name or default_agent_name(robot),
             connect=endpoints,
@@ -200,6 +203,18 @@ def agent(
         raise _fail(str(exc), 1) from None
     except ValueError as exc:  # a Zenoh config the library refuses
         raise _fail(str(exc)) from None
+
+
+#: Cap of an agent's backoff unless configured: an idle agent notices a new campaign within it.
+DEFAULT_AGENT_BACKOFF_MAX = 5.0
+
+
+def _default_backoff_max(settings: object) -> float:
+    # The settings default (30 s) suits a server hinting agents; an agent started by hand should
+    # pick up a new campaign within seconds, unless APETUNE_AGENT_BACKOFF_MAX_SECONDS says so.
+    if "agent_backoff_max_seconds" in settings.model_fields_set:  # type: ignore[attr-defined]
+        return float(settings.agent_backoff_max_seconds)  # type: ignore[attr-defined]
+    return DEFAULT_AGENT_BACKOFF_MAX
 
 
 def _agent_contexts(robot: str, model: str | None, context: list[str] | None) -> list[str]:
