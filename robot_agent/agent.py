@@ -29,6 +29,7 @@ from __future__ import annotations
 import logging
 import random
 import signal
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -405,3 +406,18 @@ def run_agent(backend: RobotBackend, options: AgentOptions) -> AgentStats:
         except KeyboardInterrupt:  # second signal: run() has closed the session already
             log.warning("aborted")
             return agent.stats
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m robot_agent.agent``: the ``apetune agent`` command without the CLI app."""
+    import typer
+
+    from service.commands import agent
+
+    app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+    app.command()(agent)
+    return app(args=argv, standalone_mode=True) or 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -44,13 +44,14 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("apetune.dispatch")
 
+_RUST_LOCATION_RE = re.compile(r"\s+at /\S+?\.rs:\d+\.?")
 # A config file that mentions scouting owns it; otherwise we turn discovery off (see zenoh_config).
 _SCOUTING_RE = re.compile(r"""["']?\bscouting\b["']?\s*:""")
 
 
 def zenoh_error(exc: BaseException) -> str:
     """A Zenoh error without the Rust source location it carries ("... at /root/.cargo/...")."""
-    return str(exc).split("  at /", 1)[0].strip()
+    return _RUST_LOCATION_RE.sub("", str(exc)).strip()
 
 
 def zenoh_config(
