@@ -1,4 +1,5 @@
 # A server on PostgreSQL and two simulated robots:  docker compose -f docker/compose.yaml up
+# Needs APETUNE_API_TOKEN in the environment (mutating REST calls send it as a Bearer token).
 # The REST API is then on http://127.0.0.1:8000 (create a campaign there or with curl).
 name: apetune
 
@@ -29,7 +30,7 @@ services:
     environment:
       APETUNE_DATABASE_URL: postgresql+psycopg://apetune:apetune@postgres:5432/apetune
       # Binding 0.0.0.0 inside the container: protect the mutating REST calls with a token.
-      APETUNE_API_TOKEN: ${APETUNE_API_TOKEN:-change-me}
+      APETUNE_API_TOKEN: ${APETUNE_API_TOKEN:?set APETUNE_API_TOKEN, e.g. export APETUNE_API_TOKEN=$(openssl rand -hex 32)}
       APETUNE_LEASE_SECONDS: "60"
     command: >-
       server --http 0.0.0.0:8000 --zenoh tcp/0.0.0.0:7447
