@@ -30,7 +30,7 @@ services:
     environment:
       APETUNE_DATABASE_URL: postgresql+psycopg://apetune:apetune@postgres:5432/apetune
       # Binding 0.0.0.0 inside the container: protect the mutating REST calls with a token.
-      APETUNE_API_TOKEN: ${APETUNE_API_TOKEN:?set APETUNE_API_TOKEN, e.g. export APETUNE_API_TOKEN=$(openssl rand -hex 32)}
+      APETUNE_API_TOKEN: ${APETUNE_API_TOKEN:?set APETUNE_API_TOKEN to a secret, e.g. from openssl rand -hex 32}
       APETUNE_LEASE_SECONDS: "60"
     command: >-
       server --http 0.0.0.0:8000 --zenoh tcp/0.0.0.0:7447
