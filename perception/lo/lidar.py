@@ -8,9 +8,13 @@ counter-clockwise from -119.7° to +119.7°. Ranges are 0.02–5.6 m; the datash
 **Motion skew.** Each beam is measured at its own time ``scan_start + i * 100 ms / 1024``, from
 the robot pose at that instant (linearly interpolated from the 200 Hz trajectory), so a scan taken
 while moving is not a rigid snapshot: a sweep spans 66.6 ms, 3.3 cm of travel at 0.5 m/s and
-3.8° at 1 rad/s. Together with the beams and voxels landing at new places on the walls once the
-robot moves, this is why strict registration-error thresholds pass while standing still and cut
-out while moving.
+3.8° at 1 rad/s. At constant velocity two consecutive scans are skewed almost alike, so skew
+alone mostly shows as a small bias (a turn reads ~1.6 % slow: the mirror turns at 2π / 0.1 s
+and the robot at 1 rad/s) plus residuals where the velocity changes. What makes registration
+residuals grow once the robot moves is the sampling: standing still, the beams and the voxel
+centroids land on the same wall spots in both scans; moving, they land elsewhere, and edges of
+the field of view and cone shadows bring in unmatched points. Strict error thresholds therefore
+pass while standing still and cut out while moving.
 
 Two lidars are mounted front and back (``DEFAULT_MOUNTS``): at x = ±0.2 m on the robot's
 centreline, the back one turned by π, their sweeps offset by half a period (50 ms) so their

@@ -26,8 +26,18 @@ Per lidar, each scan is registered to the previous scan *of the same lidar* (100
    heading convention of :func:`perception.mocap.body_velocity_from_poses`, so truth and
    observation are the same finite difference.
 
-Each observation is stamped with the later scan's time. Everything here is numerics: no
-recordings, no rooms, no files. Transforms are 2-D homogeneous (3, 3) matrices.
+Each observation is stamped with the later scan's time (its start, see the backend).
+
+**Known systematic error: voxel-grid locking.** Both scans are voxel filtered on a grid fixed in
+their own sensor frame (Open3D anchors it at the cloud's bounding box, which barely moves), as
+the paper's pipeline does. Along a wall parallel to the motion the centroids then stay put, and
+point-to-point ICP is pulled towards zero motion: at 0.2 m voxels a 0.5 m/s drive reads about
+0.2 m/s. The error is smooth, so the AKF (and APE, SOL, AOL) cannot see it; it is the main
+reason APE misorders large-voxel trials. Registering onto the unfiltered previous scan removes
+it, but also removes the standing-still/moving contrast that makes the error thresholds matter.
+
+Everything here is numerics: no recordings, no rooms, no files. Transforms are 2-D homogeneous
+(3, 3) matrices.
 """
 
 from __future__ import annotations

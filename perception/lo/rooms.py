@@ -22,6 +22,10 @@ import numpy as np
 
 CONTEXTS: tuple[str, ...] = ("clear", "clutter")
 
+#: The main rectangle of the room (m); the door recess reaches 0.4 m below ``ROOM_Y[0]``.
+ROOM_X = (-2.5, 3.5)
+ROOM_Y = (-2.3, 2.7)
+
 #: Seed of the cone layout; fixed so every recording of ``clutter`` sees the same room.
 CONE_SEED = 20
 CONE_COUNT = 14
@@ -89,16 +93,15 @@ def _cones(walls: np.ndarray) -> np.ndarray:
     """Rejection-sample the cone layout with :data:`CONE_SEED` (deterministic)."""
     rng = np.random.default_rng(CONE_SEED)
     path = np.array([[[0.0, 0.0], [1.0, 0.0]]])
-    xmin, ymin = walls.reshape(-1, 2).min(axis=0)
-    xmax, ymax = walls.reshape(-1, 2).max(axis=0)
+    lo = np.array([ROOM_X[0], ROOM_Y[0]]) + WALL_CLEARANCE
+    hi = np.array([ROOM_X[1], ROOM_Y[1]]) - WALL_CLEARANCE
+    box = walls.reshape(-1, 2)
     cones: list[np.ndarray] = []
     for _ in range(10_000):
         if len(cones) == CONE_COUNT:
             break
-        c = rng.uniform([xmin, ymin], [xmax, ymax])
-        if not (xmin + WALL_CLEARANCE < c[0] < xmax - WALL_CLEARANCE):
-            continue
-        if not (-2.3 + WALL_CLEARANCE < c[1] < 2.7 - WALL_CLEARANCE):
+        c = rng.uniform(box.min(axis=0), box.max(axis=0))
+        if not np.all((lo < c) & (c < hi)):
             continue
         if _point_segment_distance(c[None], path).min() < PATH_CLEARANCE:
             continue

@@ -2,43 +2,26 @@
 
 from __future__ import annotations
 
-import importlib
 import importlib.util
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+import perception.lo
 
-def _bind_perception_lo() -> None:
-    """Make ``perception.lo`` the real package before importing from it.
-
-    ``tests`` has no ``__init__.py`` and holds a conftest, so pytest's default import mode puts
-    ``tests`` on sys.path and ``perception`` / ``perception.lo`` resolve to the *test*
-    directories as namespace packages (the editable install's finder comes after). Children of
-    ``perception`` still load, grandchildren such as ``perception.lo.lidar`` do not. No-op when
-    the real package is already bound (e.g. under ``python -m pytest``).
-    """
-    if getattr(importlib.import_module("perception.lo"), "__file__", None):
-        return
-    real = Path(importlib.util.find_spec("perception.params").origin).parent / "lo"
-    spec = importlib.util.spec_from_file_location(
-        "perception.lo", real / "__init__.py", submodule_search_locations=[str(real)]
+if not getattr(perception.lo, "__file__", None):
+    # Without __init__.py files pytest binds perception.lo to tests/perception/lo (a namespace
+    # package); let it also search the real package so its submodules import.
+    perception.lo.__path__.append(
+        str(Path(importlib.util.find_spec("perception.params").origin).parent / "lo")
     )
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["perception.lo"] = module
-    spec.loader.exec_module(module)
-    sys.modules["perception"].lo = module
 
-
-_bind_perception_lo()
-
-from perception.lo.backend import LOBackend  # noqa: E402
-from perception.params import LO_SPACE  # noqa: E402
-from perception.recording import Recording  # noqa: E402
-from perception.trajectory import MotionProfile  # noqa: E402
-from tuner.odometry import OdometrySystem, make_backend  # noqa: E402
+from perception.lo.backend import LOBackend
+from perception.params import LO_SPACE
+from perception.recording import Recording
+from perception.trajectory import MotionProfile
+from tuner.odometry import OdometrySystem, make_backend
 
 #: Paper Table III (clear), clamped to Table I's ranges (238 ICP iterations -> 100).
 PAPER_CLEAR = {

@@ -2,41 +2,24 @@
 
 from __future__ import annotations
 
-import importlib
 import importlib.util
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+import perception.lo
 
-def _bind_perception_lo() -> None:
-    """Make ``perception.lo`` the real package before importing from it.
-
-    ``tests`` has no ``__init__.py`` and holds a conftest, so pytest's default import mode puts
-    ``tests`` on sys.path and ``perception`` / ``perception.lo`` resolve to the *test*
-    directories as namespace packages (the editable install's finder comes after). Children of
-    ``perception`` still load, grandchildren such as ``perception.lo.lidar`` do not. No-op when
-    the real package is already bound (e.g. under ``python -m pytest``).
-    """
-    if getattr(importlib.import_module("perception.lo"), "__file__", None):
-        return
-    real = Path(importlib.util.find_spec("perception.params").origin).parent / "lo"
-    spec = importlib.util.spec_from_file_location(
-        "perception.lo", real / "__init__.py", submodule_search_locations=[str(real)]
+if not getattr(perception.lo, "__file__", None):
+    # Without __init__.py files pytest binds perception.lo to tests/perception/lo (a namespace
+    # package); let it also search the real package so its submodules import.
+    perception.lo.__path__.append(
+        str(Path(importlib.util.find_spec("perception.params").origin).parent / "lo")
     )
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["perception.lo"] = module
-    spec.loader.exec_module(module)
-    sys.modules["perception"].lo = module
 
-
-_bind_perception_lo()
-
-from perception.lo.lidar import URG_04LX, LidarMount, simulate_scans  # noqa: E402
-from perception.lo.pipeline import (  # noqa: E402
+from perception.lo.lidar import URG_04LX, LidarMount, simulate_scans
+from perception.lo.pipeline import (
     LOParams,
     body_displacement,
     displacement_from_velocity,
@@ -50,9 +33,9 @@ from perception.lo.pipeline import (  # noqa: E402
     velocity_from_displacement,
     voxel_filter,
 )
-from perception.lo.rooms import make_room  # noqa: E402
-from perception.mocap import body_velocity_from_poses  # noqa: E402
-from perception.params import LO_SPACE  # noqa: E402
+from perception.lo.rooms import make_room
+from perception.mocap import body_velocity_from_poses
+from perception.params import LO_SPACE
 
 #: Mid-range parameters: well inside Table I, close to the paper's Table III.
 GOOD = LOParams(
