@@ -130,8 +130,9 @@ class Dispatcher:
     """Serve an Engine to Zenoh agents. ``start()`` opens the session, ``close()`` ends it.
 
     ``workers`` bounds concurrent engine calls; on SQLite the store serialises writers anyway,
-    so more workers only queue. ``retry_after`` is the hint sent with an empty JobReply
-    (default ``settings.agent_backoff_min_seconds``).
+    so more workers only queue. Beyond ``max_pending`` queries waiting or in progress, new ones
+    are answered ``unavailable`` (retryable) at once. ``retry_after`` is the hint sent with an
+    empty JobReply (default ``settings.agent_backoff_min_seconds``).
     """
 
     def __init__(
@@ -140,6 +141,7 @@ class Dispatcher:
         settings: Settings,
         *,
         workers: int = 4,
+        max_pending: int = 256,
         retry_after: float | None = None,
         config: zenoh.Config | None = None,
     ) -> None:
@@ -156,6 +158,8 @@ class Dispatcher:
         self.keys = wire.KeyExprs(settings.zenoh_key_prefix)
         self._config = config
         self._workers = max(1, int(workers))
+        self._max_pending = max(1, int(max_pending))
+        self._pending = 0
         self._retry_after = float(
             settings.agent_backoff_min_seconds if retry_after is None else retry_after
         )
@@ -253,10 +257,25 @@ class Dispatcher:
         if self._closing or pool is None:
             self._reply(query, False, wire.encode(wire.error_reply("unavailable", "shutting down")))
             return
+        with self._lock:
+            busy = self._pending >= self._max_pending
+            if not busy:
+                self._pending += 1
+        if busy:
+            # Backpressure: a query queued behind hundreds of others would reach the engine after
+            # its requester timed out (and a pull would then lease a trial to nobody).
+            self.stats.error("unavailable")
+            self._reply(query, False, wire.encode(wire.error_reply("unavailable", "server busy")))
+            return
         try:
             pool.submit(self._answer, query, serve)
         except RuntimeError:  # the pool shut down between the check and the submit
+            self._done()
             self._reply(query, False, wire.encode(wire.error_reply("unavailable", "shutting down")))
+
+    def _done(self) -> None:
+        with self._lock:
+            self._pending -= 1
 
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
         name = self.keys.agent_name(str(sample.key_expr))
@@ -279,6 +298,8 @@ class Dispatcher:
         except Exception:  # a bug in serve itself; the agent must still get an answer
             log.exception("unexpected failure serving %s", query.key_expr)
             ok, body = False, wire.encode(wire.error_reply("internal", "unexpected server error"))
+        finally:
+            self._done()
         self._reply(query, ok, body)
 
     @staticmethod

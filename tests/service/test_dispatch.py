@@ -370,3 +370,34 @@ def test_zenoh_config_turns_scouting_off_unless_the_file_has_it(tmp_path: Path) 
         zenoh_config(mode="peer", config_file=broken)
     with pytest.raises(ValueError, match="invalid Zenoh configuration"):
         zenoh_config(mode="peer", listen=["nonsense"])
+
+
+def test_overload_is_refused_at_once_not_queued(
+    engine: Engine, settings: Settings, port: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    real = engine.pull_job
+
+    def slow(agent):
+        time.sleep(0.4)
+        return real(agent)
+
+    monkeypatch.setattr(engine, "pull_job", slow)
+    s = settings.model_copy(update={"zenoh_listen": [f"tcp/127.0.0.1:{port}"]})
+    with Dispatcher(engine, s, workers=1, max_pending=2):
+        session = client_session(port)
+        try:
+            results: list[tuple[str, Any]] = []
+            threads = [
+                threading.Thread(target=lambda: results.append(pull(session))) for _ in range(6)
+            ]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join()
+            busy = [r for kind, r in results if kind == "error"]
+            assert len([k for k, _ in results if k == "ok"]) == 2
+            assert len(busy) == 4
+            assert all(e.code == "unavailable" and e.retryable for e in busy)
+            assert pull(session)[0] == "ok"  # and it recovers
+        finally:
+            session.close()
