@@ -32,9 +32,10 @@ from typing import Annotated, Any
 from fastapi import Depends, FastAPI, Path, Query, Request, status
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
-from pydantic import BaseModel, SecretStr
+from pydantic import BaseModel, SecretStr, TypeAdapter
+from starlette.types import ASGIApp, Receive, Scope, Send
 
 from service.engine import (
     AgentRow,
@@ -173,21 +174,16 @@ def _campaign_out(view: CampaignView) -> CampaignOut:
     )
 
 
-def _trial_out(t: TrialRow) -> TrialOut:
-    return TrialOut(
-        id=t.id, campaign_id=t.campaign_id, seq=t.seq, state=t.state, theta=t.theta,
-        params=t.params, objective_value=t.objective_value, metrics=t.metrics,
-        dropped=t.dropped, executions_recorded=t.executions_recorded, created_at=t.created_at,
-        updated_at=t.updated_at, completed_at=t.completed_at,
-    )
+# Row dataclasses carry the response fields under the same names: pydantic-core reads them
+# (from_attributes) and writes JSON in one pass, several times faster than building models in
+# Python and letting FastAPI validate them again, which matters for 1,000-trial lists.
+_TRIALS = TypeAdapter(list[TrialOut])
+_EXECUTIONS = TypeAdapter(list[ExecutionOut])
 
 
-def _execution_out(e: ExecutionRow) -> ExecutionOut:
-    return ExecutionOut(
-        index=e.index, trial_id=e.trial_id, sse=e.sse, ape=e.ape, sol=e.sol, aol=e.aol,
-        n_obs=e.n_obs, agent=e.agent, job_id=e.job_id, started_at=e.started_at,
-        finished_at=e.finished_at, recorded_at=e.recorded_at,
-    )
+def _json(adapter: TypeAdapter[Any], rows: Sequence[TrialRow] | Sequence[ExecutionRow]) -> Response:
+    models = adapter.validate_python(rows, from_attributes=True)
+    return Response(adapter.dump_json(models), media_type="application/json")
 
 
 def _agent_out(a: AgentRow) -> AgentOut:
@@ -260,6 +256,34 @@ def _token_ok(settings: Settings, authorization: str | None) -> bool:
     # (A plain str gets here when settings were copied without validation.)
     expected = (token.get_secret_value() if isinstance(token, SecretStr) else str(token)).encode()
     return secrets.compare_digest(credentials.strip().encode("utf-8", "replace"), expected)
+
+
+class BearerTokenMiddleware:
+    """Refuses non-GET requests without the right ``Authorization: Bearer`` (401).
+
+    Pure ASGI rather than a dependency so that it answers before anything else, including the
+    parsing of a malformed body, for every mutating route; and rather than Starlette's
+    BaseHTTPMiddleware, which costs about a millisecond per request.
+    """
+
+    def __init__(self, app: ASGIApp, settings: Settings) -> None:
+        self.app = app
+        self.settings = settings
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http" and scope["method"] not in _SAFE_METHODS:
+            header = next(
+                (v for k, v in scope.get("headers", ()) if k == b"authorization"), None
+            )
+            if not _token_ok(self.settings, None if header is None else header.decode("latin-1")):
+                response = JSONResponse(
+                    {"detail": "missing or invalid bearer token"},
+                    status_code=status.HTTP_401_UNAUTHORIZED,
+                    headers={"WWW-Authenticate": "Bearer"},
+                )
+                await response(scope, receive, send)
+                return
+        await self.app(scope, receive, send)
 
 
 _bearer = HTTPBearer(auto_error=False, description="settings.api_token, for non-GET calls")
@@ -352,19 +376,7 @@ def create_app(
     app.state.settings = settings
     _install_error_handlers(app)
 
-    @app.middleware("http")
-    async def _require_token(request: Request, call_next: Callable[[Request], Any]) -> Any:
-        # A middleware rather than a dependency so that it answers before anything else,
-        # including the parsing of a malformed body, for every mutating call.
-        if request.method not in _SAFE_METHODS and not _token_ok(
-            settings, request.headers.get("authorization")
-        ):
-            return JSONResponse(
-                {"detail": "missing or invalid bearer token"},
-                status_code=status.HTTP_401_UNAUTHORIZED,
-                headers={"WWW-Authenticate": "Bearer"},
-            )
-        return await call_next(request)
+    app.add_middleware(BearerTokenMiddleware, settings=settings)
 
     mutating = [Depends(_document_bearer)]
 
@@ -396,15 +408,15 @@ def create_app(
         campaign_id: CampaignId,
         offset: Annotated[int, Query(ge=0, le=MAX_ID)] = 0,
         limit: Annotated[int | None, Query(ge=1, le=100_000)] = None,
-    ) -> list[TrialOut]:
+    ) -> Response:
         """Trials by seq, with trial means once completed."""
-        return [_trial_out(t) for t in eng.list_trials(campaign_id, offset=offset, limit=limit)]
+        return _json(_TRIALS, eng.list_trials(campaign_id, offset=offset, limit=limit))
 
     @app.get("/api/campaigns/{campaign_id}/trials/{trial_id}/executions",
              response_model=list[ExecutionOut], tags=["campaigns"])
-    def list_executions(campaign_id: CampaignId, trial_id: TrialId) -> list[ExecutionOut]:
+    def list_executions(campaign_id: CampaignId, trial_id: TrialId) -> Response:
         """Executions recorded for a trial, by index."""
-        return [_execution_out(e) for e in eng.list_executions(campaign_id, trial_id)]
+        return _json(_EXECUTIONS, eng.list_executions(campaign_id, trial_id))
 
     @app.get("/api/agents", response_model=list[AgentOut], tags=["agents"])
     def list_agents() -> list[AgentOut]:

@@ -48,7 +48,7 @@ import time
 import uuid
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import datetime, timedelta
 from typing import Any, Literal, TypeVar
 
@@ -456,6 +456,12 @@ def _finite_or_none(value: Any) -> float | None:
     return v if math.isfinite(v) else None
 
 
+def _is_duplicate_execution(exc: IntegrityError) -> bool:
+    msg = str(exc.orig)
+    # PostgreSQL names the constraint; SQLite names the columns.
+    return "uq_execution_trial_index" in msg or "executions.trial_id, executions.exec_index" in msg
+
+
 def _campaign_row(m: CampaignModel) -> CampaignRow:
     return CampaignRow(
         id=m.id, name=m.name, system=m.system, context=m.context, objective=m.objective,
@@ -466,7 +472,8 @@ def _campaign_row(m: CampaignModel) -> CampaignRow:
     )
 
 
-def _trial_row(m: TrialModel, executions_recorded: int) -> TrialRow:
+def _trial_row(m: TrialModel | Any, executions_recorded: int) -> TrialRow:
+    """From an ORM object or a Core row of the trials table (same attribute names)."""
     return TrialRow(
         id=m.id, campaign_id=m.campaign_id, seq=m.seq, theta=[float(x) for x in m.theta],
         params=dict(m.params), state=m.state, objective_value=m.objective_value,
@@ -780,8 +787,11 @@ class SqlStore(Store):
             .group_by(ExecutionModel.trial_id)
             .subquery()
         )
+        # Plain rows rather than ORM objects: several times faster for a thousand trials, and
+        # nothing here is modified. Trial columns keep their attribute names, so _trial_row
+        # reads both kinds.
         q = (
-            select(TrialModel, func.coalesce(counts.c.n, 0))
+            select(TrialModel.__table__, func.coalesce(counts.c.n, 0).label("n_done"))
             .outerjoin(counts, counts.c.trial_id == TrialModel.id)
             .where(TrialModel.campaign_id == campaign_id)
         )
@@ -798,28 +808,29 @@ class SqlStore(Store):
         with self.db.read() as s:
             if s.get(CampaignModel, campaign_id) is None:
                 raise NotFound(f"campaign {campaign_id} not found")
-            return [_trial_row(m, n) for m, n in s.execute(q)]
+            return [_trial_row(r, r.n_done) for r in s.execute(q)]
 
     def best_trial(self, campaign_id: int) -> TrialRow | None:
+        value = TrialModel.objective_value
+        maximised = [o.value for o in objectives.Objective if o.maximise]
+        # One query whatever the objective: the sort key flips sign for maximised ones.
+        key = case((CampaignModel.objective.in_(maximised), -value), else_=value)
+        q = (
+            select(TrialModel.__table__, CampaignModel.executions_per_trial)
+            .join(CampaignModel, CampaignModel.id == TrialModel.campaign_id)
+            .where(TrialModel.campaign_id == campaign_id, TrialModel.state == "completed",
+                   TrialModel.dropped.is_(False), value.is_not(None))
+            .order_by(key, TrialModel.completed_at, TrialModel.id)
+            .limit(1)
+        )
         with self.db.read() as s:
-            c = s.get(CampaignModel, campaign_id)
-            if c is None:
-                raise NotFound(f"campaign {campaign_id} not found")
-            value = TrialModel.objective_value
-            q = (
-                select(TrialModel)
-                .where(TrialModel.campaign_id == campaign_id, TrialModel.state == "completed",
-                       TrialModel.dropped.is_(False), value.is_not(None))
-                .order_by(
-                    value.desc() if objectives.parse_objective(c.objective).maximise else value,
-                    TrialModel.completed_at, TrialModel.id,
-                )
-                .limit(1)
-            )
-            m = s.scalar(q)
-            if m is None:
+            row = s.execute(q).first()
+            if row is None:
+                if s.get(CampaignModel, campaign_id) is None:
+                    raise NotFound(f"campaign {campaign_id} not found")
                 return None
-            return _trial_row(m, self._execution_counts(s, [m.id], None).get(m.id, 0))
+            # A completed trial has all its executions.
+            return _trial_row(row, row.executions_per_trial)
 
     def list_executions(self, trial_id: int) -> list[ExecutionRow]:
         with self.db.read() as s:
@@ -903,7 +914,7 @@ class SqlStore(Store):
         if cond is None:
             return None
         pick = (
-            select(TrialModel)
+            select(TrialModel, CampaignModel)
             .join(CampaignModel, CampaignModel.id == TrialModel.campaign_id)
             .where(TrialModel.state == "queued", CampaignModel.status == "running", cond)
             .order_by(TrialModel.id)
@@ -921,11 +932,10 @@ class SqlStore(Store):
                 # was completed by a late report in a way we did not foresee), complete it and
                 # look again rather than hand out an empty job.
                 for _ in range(8):
-                    trial = s.scalar(pick)
-                    if trial is None:
+                    found = s.execute(pick).first()
+                    if found is None:
                         return None
-                    campaign = s.get(CampaignModel, trial.campaign_id)
-                    assert campaign is not None
+                    trial, campaign = found
                     done = self._recorded_indices(s, trial.id)
                     missing = [i for i in range(campaign.executions_per_trial) if i not in done]
                     if not missing:
@@ -941,7 +951,6 @@ class SqlStore(Store):
                         # Taken by a writer outside this process's lock: try the next one.
                         s.expire(trial)
                         continue
-                    s.refresh(trial)
                     lease = LeaseModel(
                         id=uuid.uuid4().hex, trial_id=trial.id, agent=agent_name,
                         executions=missing, expires_at=now + timedelta(seconds=lease_seconds),
@@ -949,7 +958,10 @@ class SqlStore(Store):
                     )
                     s.add(lease)
                     s.flush()
-                    return self._lease(lease, trial, campaign, len(done))
+                    taken = self._lease(lease, trial, campaign, len(done))
+                    # The UPDATE bypassed the ORM object; report the state as committed.
+                    leased = replace(taken.trial, state="leased", updated_at=now)
+                    return replace(taken, trial=leased)
                 return None
 
         return self._retry(tx)
@@ -996,12 +1008,22 @@ class SqlStore(Store):
                 f"n_obs must be a non-negative integer, got {metrics.get('n_obs')!r}"
             )
 
+        lock = (
+            select(TrialModel, CampaignModel)
+            .join(CampaignModel, CampaignModel.id == TrialModel.campaign_id)
+            .where(TrialModel.id == trial_id)
+            .with_for_update(of=TrialModel)
+        )
+
         def tx() -> RecordResult:
             with self.db.write() as s:
+                # Trial first (lock order campaign -> trial -> lease). Every change to a lease
+                # happens under its trial's lock, so the lease read next is current.
+                found = s.execute(lock).first()
                 lease = s.get(LeaseModel, job_id)
                 if lease is None:
                     raise UnknownJob(f"unknown job {job_id!r}")
-                if lease.trial_id != trial_id:
+                if found is None or lease.trial_id != trial_id:
                     raise InvalidReport(
                         f"job {job_id} is for trial {lease.trial_id}, not trial {trial_id}"
                     )
@@ -1009,10 +1031,7 @@ class SqlStore(Store):
                     raise InvalidReport(
                         f"job {job_id} was leased to agent {lease.agent!r}, not {agent!r}"
                     )
-                # Lock order campaign -> trial -> lease; the campaign is only read here.
-                trial = self._lock_trial(s, trial_id)
-                campaign = s.get(CampaignModel, trial.campaign_id)
-                assert campaign is not None
+                trial, campaign = found
                 n_exec = campaign.executions_per_trial
                 if not 0 <= index < n_exec:
                     raise InvalidReport(
@@ -1023,22 +1042,16 @@ class SqlStore(Store):
                     raise InvalidReport(
                         f"job {job_id} covers executions {sorted(lease.executions)}, not {index}"
                     )
-                s.refresh(lease, with_for_update=True)
                 done = self._recorded_indices(s, trial_id)
                 if index in done:
                     return "duplicate"
-                try:
-                    # The unique constraint is the last word on idempotence, e.g. against a
-                    # second server process on the same database.
-                    with s.begin_nested():
-                        s.add(ExecutionModel(
-                            trial_id=trial_id, index=index, sse=values["sse"],
-                            ape=values["ape"], sol=values["sol"], aol=values["aol"],
-                            n_obs=int(n_obs), agent=agent, job_id=job_id,
-                            started_at=started_at, finished_at=finished_at, recorded_at=now,
-                        ))
-                except IntegrityError:
-                    return "duplicate"
+                s.add(ExecutionModel(
+                    trial_id=trial_id, index=index, sse=values["sse"], ape=values["ape"],
+                    sol=values["sol"], aol=values["aol"], n_obs=int(n_obs), agent=agent,
+                    job_id=job_id, started_at=started_at, finished_at=finished_at,
+                    recorded_at=now,
+                ))
+                s.flush()
                 done.add(index)
                 if lease.active:
                     if set(lease.executions) <= done:
@@ -1051,7 +1064,14 @@ class SqlStore(Store):
                     self._complete_trial(s, trial, campaign, now)
                 return "recorded"
 
-        return self._retry(tx)
+        try:
+            return self._retry(tx)
+        except IntegrityError as exc:
+            # The unique constraint is the last word on idempotence: only a writer that skipped
+            # the trial lock (another program on the database) can get here.
+            if _is_duplicate_execution(exc):
+                return "duplicate"
+            raise
 
     def _complete_trial(
         self, s: Session, trial: TrialModel, campaign: CampaignModel, now: datetime

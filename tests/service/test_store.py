@@ -11,7 +11,9 @@ from typing import TYPE_CHECKING
 
 import pytest
 from sqlalchemy import text
+from sqlalchemy.exc import IntegrityError
 
+from service.db import ExecutionModel, utcnow
 from service.store import (
     WILDCARD,
     Capabilities,
@@ -21,6 +23,7 @@ from service.store import (
     NotFound,
     SqlStore,
     UnknownJob,
+    _is_duplicate_execution,
 )
 
 if TYPE_CHECKING:
@@ -350,3 +353,16 @@ def test_rejects_unsupported_urls() -> None:
         SqlStore("mysql://x@localhost/db")
     with pytest.raises(ValueError, match="psycopg"):
         SqlStore("postgresql+psycopg2://x@localhost/db")
+
+
+def test_unique_constraint_backs_up_idempotence(store: SqlStore, queue: Queue) -> None:
+    """A writer that bypasses the store's locks still cannot record an index twice, and the
+    store recognises that violation as a duplicate on both backends."""
+    queue(store, 1, executions_per_trial=1)
+    lease = store.take_lease("a", ANY_SIM)
+    assert lease is not None
+    store.record_execution(lease.job_id, lease.trial_id, 0, METRICS, "a")
+    with pytest.raises(IntegrityError) as info, store.db.write() as s:
+        s.add(ExecutionModel(trial_id=lease.trial_id, index=0, n_obs=1, agent="x",
+                             recorded_at=utcnow()))
+    assert _is_duplicate_execution(info.value)
