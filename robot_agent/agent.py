@@ -26,6 +26,7 @@ drops that result and the job.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import random
 import signal
@@ -163,7 +164,8 @@ class Agent:
             try:
                 self._loop()
             finally:
-                token.undeclare()
+                with contextlib.suppress(zenoh.ZError):  # closing the session withdraws it too
+                    token.undeclare()
         finally:
             self._session = None
             session.close()
@@ -281,10 +283,12 @@ class Agent:
                 return
             started = _now()
             try:
-                metrics = self.backend.run_execution(
-                    job.params, job.theta, seed, system=job.system, context=job.context
+                metrics = wire.Metrics.model_validate(
+                    self.backend.run_execution(
+                        job.params, job.theta, seed, system=job.system, context=job.context
+                    )
                 )
-            except Exception as exc:
+            except Exception as exc:  # includes metrics the contract cannot carry
                 log.exception("execution %s of trial %s failed", index, job.trial_id)
                 raise AgentError(f"backend failed on execution {index}: {exc}") from exc
             finished = _now()
@@ -293,7 +297,7 @@ class Agent:
                 job_id=job.job_id,
                 trial_id=job.trial_id,
                 index=index,
-                metrics=wire.Metrics.model_validate(metrics),
+                metrics=metrics,
                 agent=self.options.name,
                 started_at=started,
                 finished_at=finished,

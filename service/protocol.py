@@ -207,8 +207,10 @@ class Capabilities(BaseModel):
 
     def can_run(self, system: str, context: str) -> bool:
         """Whether a job of ``system``/``context`` fits (``"*"`` in contexts: any context)."""
-        contexts = self.contexts.get(system, [])
-        return system in self.systems and (context in contexts or WILDCARD in contexts)
+        # Case-insensitive: the server spells contexts canonically ('DN', 'carpet') whatever
+        # spelling the agent advertised.
+        contexts = {c.casefold() for c in self.contexts.get(system, [])}
+        return system in self.systems and (context.casefold() in contexts or WILDCARD in contexts)
 
 
 class JobRequest(_Message):

@@ -499,3 +499,19 @@ def test_agent_process_stops_cleanly_on_signals(
     assert f"received {sig.name}" in text and "agent proc-1 stopped" in text
     assert "Traceback" not in text
     assert wait_for(lambda: not {a.name: a for a in store.list_agents()}["proc-1"].online)
+
+
+def test_metrics_the_contract_cannot_carry_stop_the_agent() -> None:
+    class Garbage(TrivialBackend):
+        def run_execution(self, *args, **kwargs):
+            return {"ape": 1.0, "sol": 2.0, "n_obs": -3}
+
+    port = free_port()
+    server = ScriptedServer(port, job_once(a_job([0])), ack)
+    try:
+        run = Running(Agent(Garbage(), options(port)))
+        run.thread.join(5)
+    finally:
+        server.close()
+    assert isinstance(run.error, AgentError) and "n_obs" in str(run.error)
+    assert server.reports == []

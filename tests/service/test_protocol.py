@@ -232,3 +232,8 @@ def test_decode_any_dispatches_on_kind() -> None:
 def test_building_a_message_of_another_version_is_refused() -> None:
     with pytest.raises(ValueError, match="version"):
         wire.JobRequest(version=2, agent="a", capabilities=_caps())
+
+
+def test_capability_matching_ignores_the_case_of_contexts() -> None:
+    caps = wire.Capabilities(systems=["sim"], contexts={"sim": ["dnrc"]})
+    assert caps.can_run("sim", "DNRC") and not caps.can_run("SIM", "DNRC")
