@@ -104,6 +104,8 @@ SYSTEM_CONTEXTS: dict[str, tuple[str, ...]] = {
 
 _JOB_SEED_KEY = 0x4A4F42  # "JOB": keeps job seeds apart from the strategies' own streams
 MAX_SEED = 2**32 - 1
+AGENT_REFRESH_SECONDS = 5.0
+"""How stale an agent's stored ``last_seen`` may get while it keeps pulling."""
 MAX_NAME = 200
 
 
@@ -311,6 +313,9 @@ class Engine:
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        # agent name -> (capabilities, when last written to the store), see _touch_agent
+        self._seen: dict[str, tuple[Capabilities, datetime]] = {}
+        self._seen_lock = threading.Lock()
 
     # -- worker lifecycle -------------------------------------------------------------------
 
@@ -437,7 +442,28 @@ class Engine:
 
     def agent_seen(self, info: AgentInfo) -> AgentRow:
         """Register or refresh an agent (online, last seen now)."""
-        return self.store.upsert_agent(info.name, self.capabilities(info), now=self._clock())
+        caps = self.capabilities(info)
+        now = self._clock()
+        row = self.store.upsert_agent(info.name, caps, now=now)
+        with self._seen_lock:
+            self._seen[info.name] = (caps, now)
+        return row
+
+    def _touch_agent(self, name: str, caps: Capabilities, now: datetime) -> None:
+        # Idle agents poll every few seconds; writing last_seen on every poll would cost a
+        # commit (an fsync on PostgreSQL) each time. Write when the capabilities change, when
+        # the agent was marked lost, or when the stored last_seen is AGENT_REFRESH_SECONDS old.
+        with self._seen_lock:
+            known = self._seen.get(name)
+        if (
+            known is not None
+            and known[0] == caps
+            and (now - known[1]).total_seconds() < AGENT_REFRESH_SECONDS
+        ):
+            return
+        self.store.upsert_agent(name, caps, now=now)
+        with self._seen_lock:
+            self._seen[name] = (caps, now)
 
     def agent_lost(self, name: str) -> int:
         """The agent is gone: mark it offline and re-queue its jobs. Returns leases released.
@@ -446,6 +472,8 @@ class Engine:
         executions are still missing.
         """
         now = self._clock()
+        with self._seen_lock:
+            self._seen.pop(name, None)  # its next pull must mark it online again
         released = self.store.release_agent(name, now=now)
         self.store.set_agent_offline(name, now=now)
         if released:
@@ -453,13 +481,15 @@ class Engine:
         return released
 
     def pull_job(self, agent: AgentInfo) -> Job | None:
-        """Lease the next job ``agent`` can run, or None. Also refreshes the agent's record.
+        """Lease the next job ``agent`` can run, or None.
 
-        Only store transactions: safe to call from a Zenoh callback.
+        Also registers the agent, or refreshes its record (online, capabilities; ``last_seen``
+        at most AGENT_REFRESH_SECONDS stale). Only store transactions: safe to call from a
+        Zenoh callback.
         """
         caps = self.capabilities(agent)
         now = self._clock()
-        self.store.upsert_agent(agent.name, caps, now=now)
+        self._touch_agent(agent.name, caps, now)
         lease = self.store.take_lease(
             agent.name, caps, lease_seconds=self.settings.lease_seconds, now=now
         )

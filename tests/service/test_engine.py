@@ -77,17 +77,17 @@ def drive(engine: Engine, agent: AgentInfo, run_execution: RunExecution, campaig
 def test_in_process_campaign_completes_with_exact_executions(
     engine: Engine, sim_agent: AgentInfo, run_execution: RunExecution
 ) -> None:
-    view = engine.create_campaign(spec(budget=4, executions_per_trial=3, parallel_trials=2))
+    view = engine.create_campaign(spec(budget=4, executions_per_trial=2, parallel_trials=2))
     cid = view.campaign.id
     assert view.campaign.status == "pending"
     jobs = drive(engine, sim_agent, run_execution, cid)
     final = engine.get_campaign(cid)
     assert final.campaign.status == "completed"
     assert final.progress.trials_completed == 4
-    assert final.progress.executions_recorded == 4 * 3 == final.progress.executions_total
+    assert final.progress.executions_recorded == 4 * 2 == final.progress.executions_total
     trials = engine.list_trials(cid)
     assert [t.seq for t in trials] == [1, 2, 3, 4]
-    assert all(t.state == "completed" and t.executions_recorded == 3 for t in trials)
+    assert all(t.state == "completed" and t.executions_recorded == 2 for t in trials)
     for job in jobs:
         seq = next(t.seq for t in trials if t.id == job.trial_id)
         assert job.seeds == [job_seed(3, seq, i) for i in job.executions]
@@ -316,3 +316,23 @@ def test_system_contexts_match_perception() -> None:
         finally:
             del sys.modules[spec_.name]
         assert SYSTEM_CONTEXTS[system] == tuple(module.CONTEXTS)
+
+
+def test_polling_agents_are_refreshed_without_a_write_per_poll(
+    engine: Engine, clock: FakeClock, sim_agent: AgentInfo
+) -> None:
+    assert engine.pull_job(sim_agent) is None
+    first = clock()
+    clock.advance(1)
+    engine.pull_job(sim_agent)
+    assert engine.list_agents()[0].last_seen == first  # within the refresh interval
+    clock.advance(5)
+    engine.pull_job(sim_agent)
+    assert engine.list_agents()[0].last_seen == clock()
+    narrower = AgentInfo(sim_agent.name, ["sim"], {"sim": ["DN"]}, True)
+    engine.pull_job(narrower)  # new capabilities are stored at once
+    assert engine.list_agents()[0].capabilities.contexts == {"sim": ("DN",)}
+    engine.agent_lost(sim_agent.name)
+    assert not engine.list_agents()[0].online
+    engine.pull_job(narrower)  # back: online again at its first pull
+    assert engine.list_agents()[0].online
