@@ -366,9 +366,10 @@ class Engine:
         if not campaigns:
             return
         counts = self.store.trial_counts([c.id for c in campaigns])
+        on_worker = threading.current_thread() is self._thread
         for campaign in campaigns:
-            if self._stop.is_set():
-                break
+            if on_worker and self._stop.is_set():
+                break  # stopping: the other campaigns wait for the next start
             try:
                 self._advance(campaign, counts.get(campaign.id, TrialCounts()))
             except Exception:
