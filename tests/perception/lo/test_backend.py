@@ -2,20 +2,10 @@
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import numpy as np
 import pytest
-
-import perception.lo
-
-if not getattr(perception.lo, "__file__", None):
-    # Without __init__.py files pytest binds perception.lo to tests/perception/lo (a namespace
-    # package); let it also search the real package so its submodules import.
-    perception.lo.__path__.append(
-        str(Path(importlib.util.find_spec("perception.params").origin).parent / "lo")
-    )
 
 from perception.lo.backend import LOBackend
 from perception.params import LO_SPACE
