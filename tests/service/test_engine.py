@@ -2,17 +2,13 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 import threading
 from collections.abc import Callable
-from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
 
-import perception.params
 import tuner.campaign
 from service.engine import (
     SYSTEM_CONTEXTS,
@@ -300,22 +296,11 @@ def test_job_seeds_are_distinct_and_stable() -> None:
 
 
 def test_system_contexts_match_perception() -> None:
-    # Loaded from their files: under pytest, tests/perception (a namespace directory on
-    # sys.path) can shadow the perception.vo / perception.lo subpackages.
-    root = Path(perception.params.__file__).parent
-    for system, rel in (("vo", "vo/textures.py"), ("lo", "lo/rooms.py")):
-        path = root / rel
-        if not path.exists():
-            pytest.skip(f"{path} not present")
-        spec_ = importlib.util.spec_from_file_location(f"_ctx_{system}", path)
-        assert spec_ is not None and spec_.loader is not None
-        module = importlib.util.module_from_spec(spec_)
-        sys.modules[spec_.name] = module  # dataclasses look their module up there
-        try:
-            spec_.loader.exec_module(module)
-        finally:
-            del sys.modules[spec_.name]
-        assert SYSTEM_CONTEXTS[system] == tuple(module.CONTEXTS)
+    from perception.lo.rooms import CONTEXTS as LO
+    from perception.vo.textures import CONTEXTS as VO
+
+    assert SYSTEM_CONTEXTS["vo"] == tuple(VO)
+    assert SYSTEM_CONTEXTS["lo"] == tuple(LO)
 
 
 def test_polling_agents_are_refreshed_without_a_write_per_poll(
