@@ -29,7 +29,47 @@ def kendall_tau(sse: np.ndarray, scores: np.ndarray) -> float:
     ok = np.isfinite(sse) & np.isfinite(scores)
     if ok.sum() < 2:
         return float("nan")
-    return float(kendalltau(sse[ok], scores[ok], variant="b").statistic)
+    if _kendall_dis is None:
+        return float(kendalltau(sse[ok], scores[ok], variant="b").statistic)
+    return _tau_b(sse[ok], scores[ok])
+
+
+try:  # SciPy's own discordant-pair counter (Cython, O(n log n)); private, hence the fallback
+    from scipy.stats._stats import _kendall_dis
+except ImportError:  # pragma: no cover - a SciPy without it uses the public function
+    _kendall_dis = None
+
+
+def _tau_b(x: np.ndarray, y: np.ndarray) -> float:
+    """``scipy.stats.kendalltau(x, y).statistic`` without its p-value and argument handling.
+
+    The same steps as SciPy 1.17's implementation, about 10x faster on 30 trials: a bootstrap
+    (Fig. 3) makes thousands of these calls, and the web report runs one on every new trial.
+    """
+    size = x.size
+    perm = np.argsort(y)  # sort on y, then dense ranks of y
+    x, y = x[perm], y[perm]
+    y = np.r_[True, y[1:] != y[:-1]].cumsum(dtype=np.intp)
+    perm = np.argsort(x, kind="mergesort")  # stable sort on x, then dense ranks of x
+    x, y = x[perm], y[perm]
+    x = np.r_[True, x[1:] != x[:-1]].cumsum(dtype=np.intp)
+    dis = _kendall_dis(x, y)
+    obs = np.r_[True, (x[1:] != x[:-1]) | (y[1:] != y[:-1]), True]
+    cnt = np.diff(np.nonzero(obs)[0]).astype("int64", copy=False)
+    joint = int((cnt * (cnt - 1) // 2).sum())
+    xtie, ytie = _tied_pairs(x), _tied_pairs(y)
+    total = (size * (size - 1)) // 2
+    if xtie == total or ytie == total:
+        return float("nan")
+    con_minus_dis = total - xtie - ytie + joint - 2 * dis
+    tau = con_minus_dis / np.sqrt(total - xtie) / np.sqrt(total - ytie)
+    return float(min(1.0, max(-1.0, tau)))
+
+
+def _tied_pairs(ranks: np.ndarray) -> int:
+    cnt = np.bincount(ranks).astype("int64", copy=False)
+    cnt = cnt[cnt > 1]
+    return int((cnt * (cnt - 1) // 2).sum())
 
 
 def taus(trial_means: Mapping[str, np.ndarray]) -> dict[str, float]:
