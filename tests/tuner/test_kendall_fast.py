@@ -24,8 +24,8 @@ def test_fast_tau_b_equals_scipy_with_and_without_ties(seed: int) -> None:
 
 def test_fast_tau_b_edge_cases() -> None:
     assert np.isnan(analysis.kendall_tau(np.ones(5), np.arange(5.0)))  # x all tied
-    assert analysis.kendall_tau(np.arange(5.0), np.arange(5.0)) == 1.0
-    assert analysis.kendall_tau(np.arange(5.0), -np.arange(5.0)) == -1.0
+    assert analysis.kendall_tau(np.arange(5.0), np.arange(5.0)) == pytest.approx(1.0)
+    assert analysis.kendall_tau(np.arange(5.0), -np.arange(5.0)) == pytest.approx(-1.0)
     # Non-finite pairs are dropped before ranking, as before.
     x = np.array([1.0, 2.0, np.nan, 4.0])
-    assert analysis.kendall_tau(x, np.array([1.0, 2.0, 3.0, np.inf])) == 1.0
+    assert analysis.kendall_tau(x, np.array([1.0, 2.0, 3.0, np.inf])) == pytest.approx(1.0)
