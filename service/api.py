@@ -7,8 +7,15 @@ the ``on_shutdown`` hooks first (no more Zenoh callbacks), then stops the worker
 store it created itself. A hook is ``hook(app)``, sync or async; ``app.state.engine`` and
 ``app.state.settings`` are set before any hook runs.
 
+Besides the REST API the app serves the web report (``service.pages``: ``/``,
+``/campaigns/{id}``, ``/compare``), whose data is also REST: ``/api/campaigns/{id}/report``
+and ``/api/compare``. Validations (``POST /api/campaigns/{id}/validate``,
+``GET /api/campaigns/{id}/validation``) re-run a finished campaign's best θ on agents with
+ground truth (``Engine.validate_campaign``).
+
 Errors: 422 for an invalid request (pydantic's shape, ``loc`` names the field), 404 for an unknown
-campaign or trial id, 409 for cancelling a finished campaign, 401 for a missing or wrong token
+campaign or trial id, 409 for cancelling a finished campaign or validating one that cannot be
+(still running, nothing to validate, no agent with ground truth), 401 for a missing or wrong token
 when ``settings.api_token`` is set (every non-GET request needs ``Authorization: Bearer``).
 Anything else becomes a JSON 500 ``{"detail": "internal server error", ...}``; the validation
 in front of the engine exists so that no input can get there.
@@ -20,6 +27,7 @@ event loop (nor do they ever run the tuner: that is the engine worker's job).
 from __future__ import annotations
 
 import inspect
+import json
 import logging
 import math
 import secrets
@@ -34,10 +42,13 @@ from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
-from pydantic import BaseModel, SecretStr, TypeAdapter
+from pydantic import BaseModel, ConfigDict, Field, SecretStr, TypeAdapter
 from starlette.types import ASGIApp, Receive, Scope, Send
 
+from service import report
 from service.engine import (
+    MAX_VALIDATION_EXECUTIONS,
+    MIN_VALIDATION_EXECUTIONS,
     AgentRow,
     CampaignSpec,
     CampaignView,
@@ -45,7 +56,9 @@ from service.engine import (
     Engine,
     NotFound,
     SpecError,
+    ValidationView,
 )
+from service.pages import install_pages
 from service.settings import Settings, get_settings
 from service.store import ExecutionRow, SqlStore, Store, TrialRow
 
@@ -103,6 +116,40 @@ class CampaignOut(BaseModel):
     finished_at: datetime | None
     progress: ProgressOut
     best: BestOut | None
+    #: ``tuning``, or ``validation`` for the re-runs of a campaign's best θ (see /validation)
+    kind: str = "tuning"
+    #: for a validation, the campaign it validates
+    parent_id: int | None = None
+
+
+class ValidateIn(BaseModel):
+    """Body of ``POST /api/campaigns/{id}/validate``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    executions: int = Field(
+        default=30, strict=True, ge=MIN_VALIDATION_EXECUTIONS, le=MAX_VALIDATION_EXECUTIONS,
+        description="fresh executions of the best θ, run on agents with ground truth",
+    )
+
+
+class ValidationOut(BaseModel):
+    campaign_id: int
+    validation_id: int
+    status: str
+    trial_id: int
+    trial_seq: int
+    theta: list[float]
+    params: dict[str, Any]
+    executions: int
+    executions_recorded: int
+    sse: list[float | None]
+    sse_mean: float | None
+    sse_std: float | None
+    sse_ci95: list[float] | None
+    agents: list[str]
+    created_at: datetime
+    finished_at: datetime | None
 
 
 class TrialOut(BaseModel):
@@ -171,7 +218,24 @@ def _campaign_out(view: CampaignView) -> CampaignOut:
             trial_id=b.trial_id, seq=b.seq, theta=b.theta, params=b.params,
             objective=b.objective, value=b.value, metrics=b.metrics,
         ),
+        kind=c.kind, parent_id=c.parent_id,
     )
+
+
+def _validation_out(v: ValidationView) -> ValidationOut:
+    return ValidationOut(
+        campaign_id=v.campaign_id, validation_id=v.validation.id, status=v.status,
+        trial_id=v.trial_id, trial_seq=v.trial_seq, theta=v.theta, params=v.params,
+        executions=v.executions, executions_recorded=v.executions_recorded, sse=v.sse,
+        sse_mean=v.sse_mean, sse_std=v.sse_std,
+        sse_ci95=None if v.sse_ci95 is None else list(v.sse_ci95), agents=v.agents,
+        created_at=v.validation.created_at, finished_at=v.validation.finished_at,
+    )
+
+
+def _report_json(data: dict[str, Any]) -> Response:
+    return Response(json.dumps(data, separators=(",", ":"), allow_nan=False),
+                    media_type="application/json", headers={"Cache-Control": "no-store"})
 
 
 # Row dataclasses carry the response fields under the same names: pydantic-core reads them
@@ -418,6 +482,49 @@ def create_app(
         """Executions recorded for a trial, by index."""
         return _json(_EXECUTIONS, eng.list_executions(campaign_id, trial_id))
 
+    @app.post("/api/campaigns/{campaign_id}/validate", dependencies=mutating,
+              response_model=ValidationOut, tags=["validation"],
+              status_code=status.HTTP_201_CREATED,
+              responses={200: {"model": ValidationOut, "description": "already validating"}})
+    def validate_campaign(
+        campaign_id: CampaignId, response: Response, body: ValidateIn | None = None
+    ) -> ValidationOut:
+        """Run the finished campaign's best θ ``executions`` more times on agents with ground
+        truth (outside its budget and history). 201 when created; 200 with the existing one
+        when the same best trial is already validated with as many executions; 409 while the
+        campaign runs, without a best trial, or without an agent with ground truth."""
+        view, created = eng.validate_campaign(campaign_id, (body or ValidateIn()).executions)
+        if not created:
+            response.status_code = status.HTTP_200_OK
+        return _validation_out(view)
+
+    @app.get("/api/campaigns/{campaign_id}/validation", response_model=ValidationOut,
+             tags=["validation"])
+    def get_validation(campaign_id: CampaignId) -> ValidationOut:
+        """The latest validation: state, per-execution SSE (by index, null until reported),
+        mean, sample standard deviation and 95% t-interval of the mean. 404 if none."""
+        view = eng.get_validation(campaign_id)
+        if view is None:
+            raise NotFound(f"campaign {campaign_id} has no validation; POST "
+                           f"/api/campaigns/{campaign_id}/validate to start one")
+        return _validation_out(view)
+
+    @app.get("/api/campaigns/{campaign_id}/report", tags=["report"])
+    def campaign_report(campaign_id: CampaignId) -> Response:
+        """Everything the campaign page shows: formatted values, flags, Plotly figures
+        (convergence; with ground truth τ-b, r-partitions, bootstrap τ vs N; validation)."""
+        return _report_json(report.campaign_report(eng, campaign_id))
+
+    @app.get("/api/compare", tags=["report"])
+    def compare_report(
+        a: Annotated[int, Query(ge=1, le=MAX_ID, description="campaign A (e.g. APE-tuned)")],
+        b: Annotated[int, Query(ge=1, le=MAX_ID, description="campaign B (e.g. SSE-tuned)")],
+        margin: Annotated[float, Query(gt=0, lt=10, description="non-inferiority margin")] = (
+            report.DEFAULT_MARGIN),
+    ) -> Response:
+        """Everything the comparison page shows, with the verdict (docs/METHOD.md)."""
+        return _report_json(report.compare_report(eng, a, b, margin=margin))
+
     @app.get("/api/agents", response_model=list[AgentOut], tags=["agents"])
     def list_agents() -> list[AgentOut]:
         """Agents seen by the server, online or not."""
@@ -434,4 +541,5 @@ def create_app(
             return body
         return JSONResponse(body.model_dump(), status_code=status.HTTP_503_SERVICE_UNAVAILABLE)
 
+    install_pages(app, eng)
     return app

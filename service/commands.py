@@ -1,4 +1,5 @@
-"""``apetune server`` and ``apetune agent``: the fleet's two processes, as typer commands.
+"""``apetune server`` and ``apetune agent`` (the fleet's two processes), ``apetune report`` (the
+web report as one HTML file) and ``apetune demo`` (everything at once), as typer commands.
 
 :func:`register` adds them to the main typer app (``service.cli``). Heavy imports (uvicorn, the
 database stack, the simulator) happen inside the commands so that ``apetune --help`` stays fast.
@@ -64,9 +65,11 @@ def default_agent_name(robot: str) -> str:
 
 
 def register(app: typer.Typer) -> None:
-    """Add the ``server`` and ``agent`` commands to ``app``."""
+    """Add the ``server``, ``agent``, ``report`` and ``demo`` commands to ``app``."""
     app.command("server")(server)
     app.command("agent")(agent)
+    app.command("report")(report)
+    app.command("demo")(demo)
 
 
 def server(
@@ -239,3 +242,151 @@ def _backend(robot: str, contexts: list[str], ground_truth: bool):
     if robot == "trivial":
         return TrivialBackend({"sim": contexts or ["*"]}, ground_truth=ground_truth)
     return SystemBackend(robot, contexts, ground_truth=ground_truth)
+
+
+def report(
+    campaign: Annotated[int, typer.Option(help="campaign id (A)", min=1)],
+    out: Annotated[Path, typer.Option(help="HTML file to write")] = Path("report.html"),
+    compare: Annotated[
+        int | None,
+        typer.Option(help="compare with this campaign (B), e.g. the SSE-tuned one", min=1),
+    ] = None,
+    db: Annotated[
+        str | None,
+        typer.Option(help="read this database [default: APETUNE_DATABASE_URL or ./data/…]"),
+    ] = None,
+    url: Annotated[
+        str | None, typer.Option(help="or ask this running server, e.g. http://127.0.0.1:8000")
+    ] = None,
+    margin: Annotated[
+        float, typer.Option(help="verdict margin: 'as good' allows this much higher mean SSE")
+    ] = 0.10,
+) -> None:
+    """Write the campaign page (or, with --compare, the comparison) as ONE self-contained HTML
+    file: plotly.js, styles and data inline, for sharing; it needs no server."""
+    from service import report as rep
+
+    if db and url:
+        raise _fail("give --db or --url, not both")
+    if not 0 < margin < 10:
+        raise _fail("--margin must be in (0, 10), e.g. 0.1 for 10%")
+    try:
+        data = _report_from_url(url, campaign, compare, margin) if url else _report_from_db(
+            db, campaign, compare, margin)
+    except LookupError as exc:
+        raise _fail(str(exc).strip("'\""), 1) from None
+    except (OSError, ValueError) as exc:
+        raise _fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__, 1) from None
+    html = rep.render("compare.html" if compare else "campaign.html", data, standalone=True)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(html)
+    what = f"campaigns {campaign} and {compare}" if compare else f"campaign {campaign}"
+    print(f"wrote {out} ({len(html) / 1e6:.1f} MB, self-contained) for {what}")
+    if compare:
+        print(f"verdict: {data['verdict']['headline']}")
+
+
+def _report_from_db(db: str | None, campaign: int, compare: int | None, margin: float) -> dict:
+    from sqlalchemy import make_url
+    from sqlalchemy.exc import SQLAlchemyError
+
+    from service import report as rep
+    from service.engine import Engine
+    from service.settings import Settings
+    from service.store import SqlStore
+
+    settings = Settings(**({"database_url": db} if db else {}))
+    parsed = make_url(settings.database_url)
+    file = parsed.database if parsed.get_backend_name() == "sqlite" else None
+    if file not in (None, "", ":memory:") and not Path(file).expanduser().is_file():
+        # Opening it would create an empty database; say what is wrong instead.
+        raise ValueError(f"no database at {file} (give --db or --url)")
+    try:
+        store = SqlStore(settings.database_url, busy_timeout_ms=settings.sqlite_busy_timeout_ms)
+    except SQLAlchemyError as exc:
+        raise ValueError(f"cannot open the database: {str(exc).splitlines()[0]}") from None
+    try:
+        engine = Engine(store, settings)  # never started: reports only read
+        if compare:
+            return rep.compare_report(engine, campaign, compare, margin=margin)
+        return rep.campaign_report(engine, campaign)
+    finally:
+        store.close()
+
+
+def _report_from_url(url: str, campaign: int, compare: int | None, margin: float) -> dict:
+    import httpx
+
+    base = url.rstrip("/")
+    if compare:
+        path, params = "/api/compare", {"a": campaign, "b": compare, "margin": margin}
+    else:
+        path, params = f"/api/campaigns/{campaign}/report", {}
+    try:
+        r = httpx.get(base + path, params=params, timeout=60.0)
+    except httpx.HTTPError as exc:
+        raise OSError(f"cannot reach {base}: {exc}") from None
+    if r.status_code == 404:
+        raise LookupError(r.json().get("detail", "not found"))
+    if r.status_code != 200:
+        raise OSError(f"{base}{path} answered {r.status_code}: {r.text[:200]}")
+    return r.json()
+
+
+def demo(
+    db: Annotated[
+        str | None, typer.Option(help="database URL [default: SQLite in a temporary folder]")
+    ] = None,
+    budget: Annotated[int, typer.Option(help="trials per campaign", min=2)] = 24,
+    executions: Annotated[int, typer.Option(help="executions per trial", min=1)] = 5,
+    parallel: Annotated[int, typer.Option(help="trials in flight per campaign", min=1)] = 2,
+    validate: Annotated[
+        int, typer.Option(help="validation executions of each best θ", min=2)
+    ] = 30,
+    model: Annotated[str, typer.Option(help="sim sensor model: DN, DNR or DNRC")] = "DNRC",
+    seed: Annotated[int, typer.Option(help="seed of the APE campaign (SSE: seed + 1)")] = 0,
+    http: Annotated[
+        str, typer.Option(help="HTTP address of the embedded server (port 0: any free one)")
+    ] = "127.0.0.1:0",
+    out: Annotated[Path, typer.Option(help="self-contained HTML report")] = Path(
+        "demo-report.html"),
+    browser: Annotated[
+        bool | None,
+        typer.Option("--browser/--no-browser",
+                     help="open the comparison page [default: if a desktop browser is there]"),
+    ] = None,
+    serve: Annotated[
+        bool | None,
+        typer.Option("--serve/--exit",
+                     help="after the report, keep serving until Ctrl-C, or exit [default: "
+                     "serve if a browser was opened, else exit]"),
+    ] = None,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="server logs")] = False,
+) -> None:
+    """Tune sim/DNR+C by APE and by SSE at once on two simulated agents, validate both best
+    θ with ground truth, and show whether APE's are as good (page + demo-report.html)."""
+    from service.demo import DemoError, DemoOptions, run_demo
+    from service.server import ServerError, parse_http
+
+    try:
+        parse_http(http, allow_any=True)
+    except ValueError as exc:
+        raise _fail(str(exc)) from None
+    if verbose:
+        _logging(True)
+    else:
+        logging.basicConfig(level=logging.WARNING, stream=sys.stderr,
+                            format="%(name)s %(levelname)s %(message)s")
+    options = DemoOptions(
+        db_url=db, budget=budget, executions=executions, parallel_trials=parallel,
+        validate=validate, model=model, seed=seed, http=http, out=out, browser=browser,
+        serve=serve,
+    )
+    try:
+        run_demo(options)
+    except (DemoError, ServerError) as exc:
+        raise _fail(str(exc), 1) from None
+    except ValueError as exc:
+        raise _fail(str(exc)) from None
+    except KeyboardInterrupt:
+        raise typer.Exit(130) from None

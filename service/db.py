@@ -2,7 +2,10 @@
 
 Tables
 ------
-``campaigns``   one row per tuning campaign (spec, status, error).
+``campaigns``   one row per campaign (spec, status, error). ``kind`` is ``tuning`` for a campaign
+                the tuner drives, or ``validation`` for the fresh, ground-truth executions of
+                a finished campaign's best θ: then ``parent_id`` names that campaign and its
+                single trial holds the fixed θ (``service.store.SqlStore.create_validation``).
 ``trials``      one row per θ a campaign asked for: seq (1, 2, ... per campaign), θ, physical
                 params, state (queued -> leased -> completed, or cancelled), trial means.
 ``executions``  one row per reported execution; UNIQUE(trial_id, exec_index) is what makes a
@@ -53,9 +56,11 @@ from sqlalchemy import (
     UniqueConstraint,
     create_engine,
     event,
+    inspect,
     make_url,
     text,
 )
+from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column
 from sqlalchemy.pool import StaticPool
 from sqlalchemy.types import TypeDecorator
@@ -116,6 +121,20 @@ class CampaignModel(Base):
     created_at: Mapped[datetime] = mapped_column(UTCDateTime)
     updated_at: Mapped[datetime] = mapped_column(UTCDateTime)
     finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime, default=None)
+    #: tuning | validation (see the module docstring)
+    kind: Mapped[str] = mapped_column(String(16), default="tuning", server_default="tuning")
+    #: for a validation: the campaign whose best θ it re-runs
+    parent_id: Mapped[int | None] = mapped_column(
+        ForeignKey("campaigns.id", ondelete="CASCADE"), default=None, index=True
+    )
+
+
+#: Columns added after the first release: (table, column, DDL type and default). ``create_all``
+#: leaves existing tables alone, so ``Database.create_schema`` adds these to older databases.
+_ADDED_COLUMNS: tuple[tuple[str, str, str], ...] = (
+    ("campaigns", "kind", "VARCHAR(16) NOT NULL DEFAULT 'tuning'"),
+    ("campaigns", "parent_id", "INTEGER REFERENCES campaigns(id) ON DELETE CASCADE"),
+)
 
 
 class TrialModel(Base):
@@ -262,9 +281,31 @@ class Database:
         self._write_engine = self.engine.execution_options(**{WRITE_OPTION: True})
 
     def create_schema(self) -> None:
-        """Create missing tables and indexes (idempotent)."""
+        """Create missing tables and indexes, and add columns newer releases need (idempotent)."""
         with self._lock:
             Base.metadata.create_all(self.engine)
+            self._add_missing_columns()
+
+    def _add_missing_columns(self) -> None:
+        # A database made by an older release lacks the newer columns; add them in place
+        # rather than ask people to migrate by hand. Another process may race us to it.
+        existing = {t: {c["name"] for c in inspect(self.engine).get_columns(t)}
+                    for t in {t for t, _, _ in _ADDED_COLUMNS}}
+        for table, column, ddl in _ADDED_COLUMNS:
+            if column in existing[table]:
+                continue
+            guard = "IF NOT EXISTS " if not self.is_sqlite else ""
+            try:
+                with self.engine.begin() as conn:
+                    conn.exec_driver_sql(f"ALTER TABLE {table} ADD COLUMN {guard}{column} {ddl}")
+            except OperationalError as exc:
+                if "duplicate column" not in str(exc.orig):
+                    raise
+            if column == "parent_id":
+                with self.engine.begin() as conn:
+                    conn.exec_driver_sql(
+                        "CREATE INDEX IF NOT EXISTS ix_campaigns_parent_id ON campaigns (parent_id)"
+                    )
 
     @contextmanager
     def read(self) -> Iterator[Session]:

@@ -26,6 +26,16 @@ created) the worker:
    tuner raises, the campaign is marked ``failed`` with the error; store errors (database
    briefly unreachable) are logged and retried at the next tick.
 
+Validations
+-----------
+``validate_campaign(id, M)`` re-runs the best θ of a finished campaign ``M`` times on agents
+with ground truth (``Store.create_validation``: a linked campaign with that fixed θ, so each
+of its executions is an ordinary job). The worker only marks it completed; it never asks a
+tuner for it. ``get_validation`` gives its per-execution SSE with mean and 95% t-interval
+(``tuner.tuning.validation_from``). Its seed is derived from the parent's seed and the trial's
+seq, so a validation's executions are fresh (never the tuning executions of that θ) and the
+same request on the same database replays the same seeds.
+
 Jobs and seeds
 --------------
 A job is a lease: one trial, the execution indices it still misses, and one seed per index,
@@ -44,6 +54,7 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Annotated, Any, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
 from perception.params import space_for
@@ -52,6 +63,8 @@ from service.db import utcnow
 from service.settings import Settings, get_settings
 from service.store import (
     ACTIVE_STATUSES,
+    TUNING,
+    VALIDATION,
     WILDCARD,
     AgentRow,
     CampaignRow,
@@ -71,6 +84,7 @@ from service.store import (
 from tuner import objectives
 from tuner.campaign import Campaign
 from tuner.strategies.base import STRATEGY_NAMES, child_seed
+from tuner.tuning import validation_from
 
 __all__ = [
     "SYSTEM_CONTEXTS",
@@ -88,6 +102,7 @@ __all__ = [
     "Progress",
     "SpecError",
     "UnknownJob",
+    "ValidationView",
     "job_seed",
 ]
 
@@ -103,6 +118,9 @@ SYSTEM_CONTEXTS: dict[str, tuple[str, ...]] = {
 """Contexts per system: the sensor model for ``sim``, the environment for ``vo`` / ``lo``."""
 
 _JOB_SEED_KEY = 0x4A4F42  # "JOB": keeps job seeds apart from the strategies' own streams
+_VALIDATION_SEED_KEY = 0x56414C  # "VAL": a validation's seed, apart from the tuning jobs'
+MIN_VALIDATION_EXECUTIONS = 2  # an interval needs two
+MAX_VALIDATION_EXECUTIONS = 1000
 MAX_SEED = 2**32 - 1
 AGENT_REFRESH_SECONDS = 5.0
 """How stale an agent's stored ``last_seen`` may get while it keeps pulling."""
@@ -291,6 +309,45 @@ class CampaignView:
     best: BestTrial | None = None
 
 
+@dataclass(frozen=True)
+class ValidationView:
+    """The latest validation of a campaign: per-execution SSE and its summary so far.
+
+    ``sse[i]`` is execution ``i``'s SSE (None while not reported, or undefined); ``sse_mean``,
+    ``sse_std`` (sample, ddof 1) and ``sse_ci95`` (Student t, 95%) use the finite values
+    reported so far and are None below two of them; ``complete`` says whether all ``executions``
+    are in.
+    """
+
+    campaign_id: int
+    validation: CampaignRow
+    trial_id: int
+    trial_seq: int
+    theta: list[float]
+    params: dict[str, Any]
+    executions: int
+    sse: list[float | None]
+    agents: list[str]
+    sse_mean: float | None
+    sse_std: float | None
+    sse_ci95: tuple[float, float] | None
+
+    @property
+    def status(self) -> str:
+        return self.validation.status
+
+    executions_recorded: int
+
+    @property
+    def complete(self) -> bool:
+        return self.validation.status == "completed"
+
+    @property
+    def n(self) -> int:
+        """How many finite SSE values the summary uses."""
+        return sum(v is not None for v in self.sse)
+
+
 # -- the engine -----------------------------------------------------------------------------
 
 
@@ -376,6 +433,13 @@ class Engine:
                 log.exception("could not advance campaign %s", campaign.id)
 
     def _advance(self, c: CampaignRow, n: TrialCounts) -> None:
+        if c.kind == VALIDATION:
+            # Its one trial was queued with it; there is nothing to ask, only to finish.
+            if n.completed >= c.budget and self.store.set_campaign_status(
+                c.id, "completed", expect=ACTIVE_STATUSES, now=self._clock()
+            ):
+                log.info("validation %s of campaign %s completed", c.id, c.parent_id)
+            return
         if n.completed >= c.budget:
             if self.store.set_campaign_status(
                 c.id, "completed", expect=ACTIVE_STATUSES, now=self._clock()
@@ -610,10 +674,97 @@ class Engine:
         return CampaignView(c, _progress(c, counts), None if best is None else _best(c, best))
 
     def list_campaigns(self) -> list[CampaignView]:
-        """All campaigns with progress (no best trial: that is one more query per campaign)."""
-        campaigns = self.store.list_campaigns()
+        """All tuning campaigns with progress (no best trial: one more query per campaign).
+
+        Validations are not listed; they are reached through their campaign
+        (``get_validation``).
+        """
+        campaigns = self.store.list_campaigns(kind=TUNING)
         counts = self.store.trial_counts([c.id for c in campaigns])
         return [CampaignView(c, _progress(c, counts.get(c.id, TrialCounts()))) for c in campaigns]
+
+    # -- validations (any thread) -----------------------------------------------------------
+
+    def validate_campaign(self, campaign_id: int, executions: int) -> tuple[ValidationView, bool]:
+        """Start (or find) the validation of a finished campaign's best θ; ``(view, created)``.
+
+        ``executions`` fresh executions, each an ordinary job for an agent with ground truth.
+        Idempotent while the best trial and ``executions`` are the same (``created`` False).
+        NotFound for an unknown campaign; SpecError for a bad ``executions``; Conflict when
+        the campaign is a validation, still running, has no valid best trial, or no
+        registered agent of its system has ground truth.
+        """
+        if (
+            isinstance(executions, bool)
+            or not isinstance(executions, int)
+            or not MIN_VALIDATION_EXECUTIONS <= executions <= MAX_VALIDATION_EXECUTIONS
+        ):
+            raise SpecError(
+                "executions",
+                f"must be an integer in {MIN_VALIDATION_EXECUTIONS}..{MAX_VALIDATION_EXECUTIONS}"
+                f", got {executions!r}",
+            )
+        c = self.store.get_campaign(campaign_id)
+        if c.kind == VALIDATION:
+            raise Conflict(f"campaign {campaign_id} is a validation; validate campaign "
+                           f"{c.parent_id} instead")
+        if c.status in ACTIVE_STATUSES:
+            # Its best θ may still change; a validation is of the final answer.
+            raise Conflict(f"campaign {campaign_id} is still {c.status}; validate it when it "
+                           "has finished (or cancel it first)")
+        best = self.store.best_trial(campaign_id)
+        if best is None or _best(c, best) is None:
+            raise Conflict(f"campaign {campaign_id} has no completed trial with a valid "
+                           f"{c.objective} to validate")
+        if not self._ground_truth_available(c.system):
+            raise Conflict(f"validation needs ground truth, but no registered {c.system} agent "
+                           "has it; start an agent with ground truth (apetune agent "
+                           "--ground-truth)")
+        seed = child_seed(c.seed, _VALIDATION_SEED_KEY, best.seq)
+        row, created = self.store.create_validation(
+            campaign_id, best.id, executions, seed, now=self._clock()
+        )
+        if created:
+            log.info("campaign %s: validation %s of trial %s, %d executions",
+                     campaign_id, row.id, best.seq, executions)
+            self.wake()
+        return self._validation_view(campaign_id, row), created
+
+    def get_validation(self, campaign_id: int) -> ValidationView | None:
+        """The latest validation of a campaign, or None (NotFound for an unknown campaign)."""
+        c = self.store.get_campaign(campaign_id)
+        if c.kind == VALIDATION:
+            return self._validation_view(int(c.parent_id or 0), c)
+        rows = self.store.list_campaigns(kind=VALIDATION, parent_id=campaign_id)
+        return self._validation_view(campaign_id, rows[-1]) if rows else None
+
+    def _validation_view(self, campaign_id: int, v: CampaignRow) -> ValidationView:
+        trials = self.store.list_trials(v.id)
+        trial = trials[0] if trials else None
+        sse: list[float | None] = [None] * v.executions_per_trial
+        agents: list[str] = []
+        executions = self.store.list_campaign_executions(v.id)
+        for e in executions:
+            if 0 <= e.index < len(sse):
+                sse[e.index] = e.sse
+            if e.agent not in agents:
+                agents.append(e.agent)
+        finite = [x for x in sse if x is not None and math.isfinite(x)]
+        mean = std = ci = None
+        if len(finite) >= 2:
+            summary = validation_from(np.asarray(finite))
+            mean, ci = summary.sse_mean, summary.sse_ci95
+            std = float(np.std(finite, ddof=1))
+        elif finite:
+            mean = float(finite[0])
+        opts = v.strategy_options
+        return ValidationView(
+            campaign_id=campaign_id, validation=v,
+            trial_id=int(opts.get("trial_id", 0)), trial_seq=int(opts.get("trial_seq", 0)),
+            theta=list(trial.theta) if trial else [], params=dict(trial.params) if trial else {},
+            executions=v.executions_per_trial, sse=sse, agents=agents,
+            sse_mean=mean, sse_std=std, sse_ci95=ci, executions_recorded=len(executions),
+        )
 
     def list_trials(
         self, campaign_id: int, *, offset: int = 0, limit: int | None = None

@@ -33,8 +33,11 @@ class ServerError(RuntimeError):
     """The server cannot start (database unreachable, port taken, bad Zenoh config)."""
 
 
-def parse_http(http: str) -> tuple[str, int]:
-    """``host:port``, ``[v6]:port``, ``:port`` or ``port`` → (host, port); ValueError if bad."""
+def parse_http(http: str, *, allow_any: bool = False) -> tuple[str, int]:
+    """``host:port``, ``[v6]:port``, ``:port`` or ``port`` → (host, port); ValueError if bad.
+
+    ``allow_any`` accepts port 0 (any free port, for embedded servers).
+    """
     text = http.strip()
     if text.startswith("["):
         host, sep, port = text[1:].partition("]:")
@@ -49,7 +52,7 @@ def parse_http(http: str) -> tuple[str, int]:
         number = int(port)
     except ValueError:
         raise ValueError(f"--http {http!r}: expected host:port, e.g. 127.0.0.1:8000") from None
-    if not 0 < number < 65536:
+    if not (0 if allow_any else 1) <= number < 65536:
         raise ValueError(f"--http {http!r}: port must be 1..65535")
     return host, number
 
@@ -230,6 +233,108 @@ def run_server(
         store.close()
         if sock is not None:
             sock.close()
+
+
+class EmbeddedServer:
+    """A whole server (database, engine, Zenoh dispatcher, HTTP) on a background thread of this
+    process: ``apetune demo`` and tests use it where ``run_server`` would block.
+
+    ``start()`` returns once HTTP is served (the port is known then: ``settings.http_port`` 0
+    picks a free one, see ``url``); ``stop()`` shuts uvicorn down, whose lifespan closes the
+    Zenoh session and stops the engine worker, then closes the store. Idempotent, and also
+    the context manager's exit. Raises ServerError as ``run_server`` does.
+    """
+
+    def __init__(self, settings: Any, *, log_level: str = "warning") -> None:
+        self.settings = settings
+        self.log_level = log_level
+        self.store: Any = None
+        self.engine: Any = None
+        self.dispatcher: Any = None
+        self._server: Any = None
+        self._thread: threading.Thread | None = None
+        self._sock: socket.socket | None = None
+        self.host = settings.http_host
+        self.port = int(settings.http_port)
+
+    @property
+    def url(self) -> str:
+        host = self.host if ":" not in self.host else f"[{self.host}]"
+        return f"http://{host}:{self.port}"
+
+    def start(self, timeout: float = 30.0) -> EmbeddedServer:
+        import time
+
+        import uvicorn
+        from sqlalchemy.exc import SQLAlchemyError
+
+        from service.api import create_app
+        from service.dispatch import Dispatcher
+        from service.engine import Engine
+        from service.store import SqlStore
+
+        s = self.settings
+        try:
+            self.store = SqlStore(s.database_url, busy_timeout_ms=s.sqlite_busy_timeout_ms)
+            self.store.ping()
+        except (SQLAlchemyError, OSError) as exc:
+            raise ServerError(
+                f"cannot open database {_safe_url(s.database_url)}: {str(exc).splitlines()[0]}"
+            ) from None
+        try:
+            self.engine = Engine(self.store, s)
+            self.dispatcher = Dispatcher(self.engine, s)
+            self._sock = _bind(self.host, self.port)
+            self.port = self._sock.getsockname()[1]
+            try:
+                self.dispatcher.start()
+            except ValueError as exc:
+                raise ServerError(str(exc)) from None
+            dispatcher = self.dispatcher
+            app = create_app(s, engine=self.engine, on_shutdown=lambda _app: dispatcher.close())
+            config = uvicorn.Config(
+                app, host=self.host, port=self.port, log_level=self.log_level, lifespan="on",
+                access_log=False,
+            )
+            self._server = uvicorn.Server(config)
+            sock = self._sock
+            self._thread = threading.Thread(
+                target=lambda: self._server.run(sockets=[sock]), name="apetune-http", daemon=True
+            )
+            self._thread.start()
+            deadline = time.monotonic() + timeout
+            while not self._server.started:
+                if not self._thread.is_alive() or time.monotonic() > deadline:
+                    raise ServerError(f"the HTTP server did not start on {self.url}")
+                time.sleep(0.02)
+        except BaseException:
+            self.stop()
+            raise
+        return self
+
+    def stop(self, timeout: float = 15.0) -> None:
+        if self._server is not None:
+            self._server.should_exit = True
+        if self._thread is not None:
+            self._thread.join(timeout)
+            self._thread = None
+        if self.dispatcher is not None:
+            self.dispatcher.close()  # idempotent; the lifespan normally did it already
+            self.dispatcher = None
+        if self.engine is not None:
+            self.engine.stop()
+        if self.store is not None:
+            self.store.close()
+            self.store = None
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+
+    def __enter__(self) -> EmbeddedServer:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -16,6 +16,17 @@ Life of a trial
 
     cancel_campaign: queued/leased -> cancelled
 
+Validations
+-----------
+A *validation* re-runs the best θ of a finished campaign ``M`` more times, on agents with
+ground truth, to measure its SSE afresh. It is a campaign of its own (``kind = "validation"``,
+``parent_id`` = the tuned campaign, objective ``sse``, strategy ``fixed``, budget 1,
+``executions_per_trial = M``) created *with* its single trial in one transaction
+(``create_validation``). Everything else is the ordinary machinery: the trial is leased only to
+agents with ground truth (``take_lease``'s rule for ``sse`` campaigns), its reports are
+idempotent, and it completes like any trial; it counts against no budget and never enters the
+tuned campaign's history, because it belongs to another campaign.
+
 A *lease* is one job handed to one agent: one trial and the execution indices that were missing
 when it was taken, valid until ``expires_at``. A trial has at most one active lease. Reports
 are idempotent on (trial, index): the first report of an index is ``"recorded"``, any later one
@@ -81,6 +92,10 @@ CAMPAIGN_STATUSES: tuple[str, ...] = ("pending", "running", "completed", "cancel
 ACTIVE_STATUSES: tuple[str, ...] = ("pending", "running")
 TERMINAL_STATUSES: tuple[str, ...] = ("completed", "cancelled", "failed")
 TRIAL_STATES: tuple[str, ...] = ("queued", "leased", "completed", "cancelled")
+TUNING, VALIDATION = "tuning", "validation"
+CAMPAIGN_KINDS: tuple[str, ...] = (TUNING, VALIDATION)
+FIXED_STRATEGY = "fixed"
+"""Strategy name of a validation campaign: its one θ is given, no tuner is ever asked."""
 
 WILDCARD = "*"
 """A context list containing ``"*"`` means every context of that system."""
@@ -146,6 +161,14 @@ class CampaignRow:
     created_at: datetime
     updated_at: datetime
     finished_at: datetime | None
+    #: ``tuning`` or ``validation`` (module docstring)
+    kind: str = "tuning"
+    #: for a validation, the campaign whose best θ it re-runs
+    parent_id: int | None = None
+
+    @property
+    def is_validation(self) -> bool:
+        return self.kind == VALIDATION
 
 
 @dataclass(frozen=True)
@@ -280,8 +303,34 @@ class Store(ABC):
         """The campaign, or NotFound."""
 
     @abstractmethod
-    def list_campaigns(self, statuses: Iterable[str] | None = None) -> list[CampaignRow]:
-        """Campaigns (optionally only those with one of ``statuses``), oldest first."""
+    def list_campaigns(
+        self,
+        statuses: Iterable[str] | None = None,
+        *,
+        kind: str | None = None,
+        parent_id: int | None = None,
+    ) -> list[CampaignRow]:
+        """Campaigns, oldest first; optionally only those with one of ``statuses``, of one
+        ``kind`` (``tuning`` / ``validation``), or validations of ``parent_id``."""
+
+    @abstractmethod
+    def create_validation(
+        self,
+        parent_id: int,
+        trial_id: int,
+        executions: int,
+        seed: int,
+        *,
+        now: datetime | None = None,
+    ) -> tuple[CampaignRow, bool]:
+        """A validation of trial ``trial_id`` of campaign ``parent_id``: ``executions`` fresh
+        executions of its θ (module docstring). Returns ``(campaign, created)``.
+
+        Idempotent: if a validation of the same trial with the same number of executions
+        exists and was neither cancelled nor failed, it is returned with ``created=False``.
+        NotFound for an unknown campaign or a trial of another campaign; Conflict when the
+        parent is itself a validation or the trial is not completed.
+        """
 
     @abstractmethod
     def set_campaign_status(
@@ -354,6 +403,11 @@ class Store(ABC):
     @abstractmethod
     def list_executions(self, trial_id: int) -> list[ExecutionRow]:
         """Executions of a trial by index (NotFound if the trial does not exist)."""
+
+    @abstractmethod
+    def list_campaign_executions(self, campaign_id: int) -> list[ExecutionRow]:
+        """Every execution of every trial of a campaign, by trial id then index, in one go
+        (NotFound if the campaign does not exist)."""
 
     # agents --------------------------------------------------------------------------------
 
@@ -468,7 +522,8 @@ def _campaign_row(m: CampaignModel) -> CampaignRow:
         strategy=m.strategy, strategy_options=dict(m.strategy_options or {}), budget=m.budget,
         executions_per_trial=m.executions_per_trial, parallel_trials=m.parallel_trials,
         seed=int(m.seed), status=m.status, error=m.error, created_at=m.created_at,
-        updated_at=m.updated_at, finished_at=m.finished_at,
+        updated_at=m.updated_at, finished_at=m.finished_at, kind=m.kind or TUNING,
+        parent_id=m.parent_id,
     )
 
 
@@ -620,12 +675,78 @@ class SqlStore(Store):
                 raise NotFound(f"campaign {campaign_id} not found")
             return _campaign_row(m)
 
-    def list_campaigns(self, statuses: Iterable[str] | None = None) -> list[CampaignRow]:
+    def list_campaigns(
+        self,
+        statuses: Iterable[str] | None = None,
+        *,
+        kind: str | None = None,
+        parent_id: int | None = None,
+    ) -> list[CampaignRow]:
         q = select(CampaignModel).order_by(CampaignModel.id)
         if statuses is not None:
             q = q.where(CampaignModel.status.in_(list(statuses)))
+        if kind is not None:
+            q = q.where(CampaignModel.kind == kind)
+        if parent_id is not None:
+            q = q.where(CampaignModel.parent_id == parent_id)
         with self.db.read() as s:
             return [_campaign_row(m) for m in s.scalars(q)]
+
+    def create_validation(
+        self,
+        parent_id: int,
+        trial_id: int,
+        executions: int,
+        seed: int,
+        *,
+        now: datetime | None = None,
+    ) -> tuple[CampaignRow, bool]:
+        now = self._now(now)
+        if isinstance(executions, bool) or not isinstance(executions, int) or executions < 1:
+            raise ValueError(f"executions must be an integer >= 1, got {executions!r}")
+
+        def tx() -> tuple[CampaignRow, bool]:
+            with self.db.write() as s:
+                # The parent's row lock serialises two concurrent requests, so the
+                # idempotence check below cannot let both create one.
+                parent = self._lock_campaign(s, parent_id)
+                if parent.kind == VALIDATION:
+                    raise Conflict(f"campaign {parent_id} is a validation; validate campaign "
+                                   f"{parent.parent_id} instead")
+                trial = s.get(TrialModel, trial_id)
+                if trial is None or trial.campaign_id != parent_id:
+                    raise NotFound(f"trial {trial_id} not found in campaign {parent_id}")
+                if trial.state != "completed":
+                    raise Conflict(f"trial {trial_id} is {trial.state}, not completed")
+                for m in s.scalars(
+                    select(CampaignModel)
+                    .where(CampaignModel.parent_id == parent_id,
+                           CampaignModel.status.not_in(("cancelled", "failed")))
+                    .order_by(CampaignModel.id.desc())
+                ):
+                    same = (m.strategy_options or {}).get("trial_id") == trial_id
+                    if same and m.executions_per_trial == executions:
+                        return _campaign_row(m), False
+                m = CampaignModel(
+                    name=f"validation of campaign {parent_id}, trial {trial.seq}",
+                    system=parent.system, context=parent.context,
+                    objective=objectives.Objective.SSE.value, strategy=FIXED_STRATEGY,
+                    strategy_options={"trial_id": trial_id, "trial_seq": trial.seq},
+                    budget=1, executions_per_trial=executions, parallel_trials=1,
+                    seed=int(seed), status="running", created_at=now, updated_at=now,
+                    kind=VALIDATION, parent_id=parent_id,
+                )
+                s.add(m)
+                s.flush()
+                s.add(TrialModel(
+                    campaign_id=m.id, seq=1, theta=[float(x) for x in trial.theta],
+                    params=dict(trial.params), state="queued", dropped=False,
+                    created_at=now, updated_at=now,
+                ))
+                s.flush()
+                return _campaign_row(m), True
+
+        return self._retry(tx)
 
     def set_campaign_status(
         self,
@@ -839,6 +960,27 @@ class SqlStore(Store):
             q = (select(ExecutionModel).where(ExecutionModel.trial_id == trial_id)
                  .order_by(ExecutionModel.index))
             return [_execution_row(m) for m in s.scalars(q)]
+
+    def list_campaign_executions(self, campaign_id: int) -> list[ExecutionRow]:
+        q = (
+            select(ExecutionModel.__table__)
+            .join(TrialModel, TrialModel.id == ExecutionModel.trial_id)
+            .where(TrialModel.campaign_id == campaign_id)
+            .order_by(ExecutionModel.trial_id, ExecutionModel.index)
+        )
+        with self.db.read() as s:
+            if s.get(CampaignModel, campaign_id) is None:
+                raise NotFound(f"campaign {campaign_id} not found")
+            # Core rows (thousands for a big campaign); the column is exec_index there.
+            return [
+                ExecutionRow(
+                    id=r.id, trial_id=r.trial_id, index=r.exec_index, sse=r.sse, ape=r.ape,
+                    sol=r.sol, aol=r.aol, n_obs=r.n_obs, agent=r.agent, job_id=r.job_id,
+                    started_at=r.started_at, finished_at=r.finished_at,
+                    recorded_at=r.recorded_at,
+                )
+                for r in s.execute(q)
+            ]
 
     # -- agents -----------------------------------------------------------------------------
 

@@ -1,0 +1,119 @@
+"""The web report's pages and static files, added to the REST app by ``service.api.create_app``.
+
+``/``                       campaigns with status, best value, validation; compare links
+``/campaigns/{id}``         one campaign, live while it runs (``service.report.campaign_report``)
+``/compare?a={id}&b={id}``  two campaigns side by side with the verdict (``compare_report``)
+``/static/...``             CSS and the page script (``service/static``); ``plotly.min.js``
+                            comes from the installed plotly package, so nothing is loaded from
+                            the internet
+
+Handlers only parse the URL, call ``service.report`` and render; an unknown id is a 404 page,
+never a 500. A page's data is also served as JSON by ``/api/campaigns/{id}/report`` and
+``/api/compare`` (``service.api``), which is what the pages poll.
+"""
+
+from __future__ import annotations
+
+import gzip
+import threading
+from typing import Annotated, Any
+
+from fastapi import FastAPI, Query, Request
+from fastapi.exception_handlers import http_exception_handler
+from fastapi.responses import HTMLResponse, RedirectResponse, Response
+from fastapi.staticfiles import StaticFiles
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from service import report
+from service.engine import Engine, NotFound
+
+_MAX_ID = 2**31 - 1
+_PLOTLY_GZ: bytes | None = None
+_PLOTLY_LOCK = threading.Lock()
+
+
+def _parse_id(text: str | None) -> int | None:
+    """A campaign id from the URL, or None if it cannot be one (the page is then a 404)."""
+    if text is None or not text.strip().isdigit():
+        return None
+    value = int(text.strip())
+    return value if 1 <= value <= _MAX_ID else None
+
+
+def not_found(message: str, status_code: int = 404) -> HTMLResponse:
+    title = "Not found" if status_code == 404 else "Bad request"
+    body = report.render("error.html", {"flags": {}, "display": {}}, status=title,
+                         message=message)
+    return HTMLResponse(body, status_code=status_code)
+
+
+def _plotly_gz() -> bytes:
+    # 4.8 MB of JavaScript is about 1.4 MB gzipped; compress once, on first use.
+    global _PLOTLY_GZ
+    with _PLOTLY_LOCK:
+        if _PLOTLY_GZ is None:
+            _PLOTLY_GZ = gzip.compress(report.plotly_js_path().read_bytes(), compresslevel=6)
+        return _PLOTLY_GZ
+
+
+def install_pages(app: FastAPI, engine: Engine) -> None:
+    """Add the pages, the static files and an HTML 404 for non-API paths to ``app``."""
+
+    @app.get("/", response_class=HTMLResponse, include_in_schema=False)
+    def index() -> HTMLResponse:
+        return HTMLResponse(report.render("index.html", report.index_report(engine)))
+
+    @app.get("/campaigns/{campaign_id}", response_class=HTMLResponse, include_in_schema=False)
+    def campaign_page(campaign_id: str) -> Response:
+        cid = _parse_id(campaign_id)
+        if cid is None:
+            return not_found(f"There is no campaign {campaign_id!r}: ids are positive integers.")
+        try:
+            data = report.campaign_report(engine, cid)
+        except report.NotACampaign as exc:
+            # A validation has no page of its own; it is a section of its campaign's.
+            return RedirectResponse(f"/campaigns/{exc.parent_id}#validation", status_code=303)
+        except NotFound:
+            return not_found(f"There is no campaign {cid}.")
+        return HTMLResponse(report.render("campaign.html", data))
+
+    @app.get("/compare", response_class=HTMLResponse, include_in_schema=False)
+    def compare_page(
+        a: str | None = None,
+        b: str | None = None,
+        margin: Annotated[float, Query(gt=0, lt=10)] = report.DEFAULT_MARGIN,
+    ) -> Response:
+        if a is None and b is None:
+            return HTMLResponse(report.render("index.html", report.index_report(engine)))
+        ids = [_parse_id(a), _parse_id(b)]
+        if None in ids:
+            return not_found("Compare needs two campaign ids: /compare?a=1&b=2.", 400)
+        try:
+            data = report.compare_report(engine, ids[0], ids[1], margin=margin)  # type: ignore[arg-type]
+        except report.NotACampaign as exc:
+            return not_found(f"{exc}; compare campaign {exc.parent_id} instead.")
+        except NotFound as exc:
+            return not_found(f"Cannot compare: {exc}.")
+        return HTMLResponse(report.render("compare.html", data))
+
+    @app.get("/static/plotly.min.js", include_in_schema=False)
+    def plotly_js(request: Request) -> Response:
+        headers = {"Cache-Control": "public, max-age=86400", "Vary": "Accept-Encoding"}
+        if "gzip" in request.headers.get("accept-encoding", ""):
+            headers["Content-Encoding"] = "gzip"
+            return Response(_plotly_gz(), media_type="text/javascript", headers=headers)
+        return Response(report.plotly_js_path().read_bytes(), media_type="text/javascript",
+                        headers=headers)
+
+    app.mount("/static", StaticFiles(directory=str(report.STATIC)), name="static")
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException) -> Any:
+        # People get a page, programs (anything under /api) keep the JSON error.
+        if (
+            exc.status_code == 404
+            and request.method in ("GET", "HEAD")
+            and not request.url.path.startswith("/api")
+        ):
+            return not_found(f"There is no page {request.url.path}.")
+        return await http_exception_handler(request, exc)

@@ -1,0 +1,868 @@
+"""The data behind the web report: one campaign (``/campaigns/{id}``) or two side by side
+(``/compare``), as plain JSON-safe dicts, and their rendering to HTML.
+
+The same dict feeds three things, so they always agree: the page's first render (Jinja2,
+``service/templates``), its live updates (the page polls ``/api/campaigns/{id}/report`` or
+``/api/compare`` and applies the new dict without a reload, ``service/static/report.js``), and
+the self-contained file of ``apetune report`` (the dict, the CSS and plotly.js inlined).
+
+A report dict has
+  ``display``  every number or word the page shows, already formatted (by :func:`fmt` here, so
+               the page and its updates format alike); elements carry ``data-bind="key"``;
+  ``flags``    booleans that show or hide sections (``data-show-if="flag"``); ``live`` says
+               whether anything can still change (the page polls only then);
+  ``figures``  complete Plotly figures ``{"data": [...], "layout": {...}}`` by name;
+  ``urls``     where the page polls and links to (None in a self-contained file);
+plus raw values (campaign, best, validation) for programs.
+
+Analyses follow the paper's Sec. IV-E over the campaign's *kept* trials: completed, not
+dropped, with SSE, APE, SOL and AOL all defined. Kendall τ-b of each approach against mean SSE
+(``tuner.analysis.taus``), the r-partition curves (Fig. 4, ``tuner.analysis.partitions``) and
+the bootstrap of τ against N executions per trial (Fig. 3, ``tuner.analysis.bootstrap_taus``,
+100 resamples, N = 1..executions_per_trial). They need ground truth, i.e. agents that reported
+SSE; without it the page says so.
+
+The verdict of a comparison (:func:`verdict`) is defined in its docstring and in
+docs/METHOD.md.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+from collections import OrderedDict
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy import stats
+
+from perception.metrics import ExecutionMetrics
+from perception.params import ParamSpace, space_for
+from service.engine import CampaignView, Engine, NotFound, ValidationView
+from service.store import ACTIVE_STATUSES, VALIDATION, CampaignRow, ExecutionRow, TrialRow
+from tuner import analysis, objectives
+
+TEMPLATES = Path(__file__).with_name("templates")
+STATIC = Path(__file__).with_name("static")
+
+#: r values of the partition curves (Fig. 4), as in ``tuner.study``
+PARTITION_RS: tuple[float, ...] = tuple(round(0.05 * i, 2) for i in range(20))
+BOOTSTRAP_RESAMPLES = 100  # the paper's Fig. 3
+DEFAULT_MARGIN = 0.10
+"""Non-inferiority margin of :func:`verdict`: "as good" allows a mean SSE up to 10% higher."""
+
+COLORS = {"sse": "#222222", "ape": "#1f77b4", "sol": "#ff7f0e", "aol": "#2ca02c"}
+LABELS = {"sse": "SSE (ground truth)", "ape": "APE", "sol": "SOL", "aol": "AOL"}
+SIDE_COLORS = {"a": "#1f77b4", "b": "#444444"}
+DASH = "—"
+
+
+class NotACampaign(NotFound):
+    """The id is a validation's; its report is its parent campaign's (``parent_id``)."""
+
+    def __init__(self, campaign_id: int, parent_id: int) -> None:
+        super().__init__(f"campaign {campaign_id} is a validation of campaign {parent_id}")
+        self.parent_id = parent_id
+
+
+# -- formatting -----------------------------------------------------------------------------
+
+
+def fmt(value: Any, digits: int = 4) -> str:
+    """A number as the pages show it: ``digits`` significant digits, ints as ints, ``—`` for
+    missing or non-finite values."""
+    if value is None or isinstance(value, bool):
+        return DASH if value is None else str(value)
+    if isinstance(value, int | np.integer):
+        return str(int(value))
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        return str(value)
+    if not math.isfinite(v):
+        return DASH
+    return f"{v:.{digits}g}"
+
+
+def fmt_tau(value: float | None) -> str:
+    return DASH if value is None or not math.isfinite(value) else f"{value:.3f}"
+
+
+def fmt_pct(value: float | None, digits: int = 1) -> str:
+    return DASH if value is None or not math.isfinite(value) else f"{100 * value:.{digits}f}%"
+
+
+def fmt_time(value: datetime | None) -> str:
+    return DASH if value is None else value.astimezone(UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
+
+
+def _finite(value: Any) -> float | None:
+    if value is None or isinstance(value, bool):
+        return None
+    v = float(value)
+    return v if math.isfinite(v) else None
+
+
+def json_safe(value: Any) -> Any:
+    """``value`` with NaN/inf as None, numpy scalars as Python ones, datetimes as ISO text."""
+    if isinstance(value, dict):
+        return {str(k): json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return json_safe(value.tolist())
+    if isinstance(value, bool | np.bool_):
+        return bool(value)
+    if isinstance(value, int | np.integer):
+        return int(value)
+    if isinstance(value, float | np.floating):
+        return _finite(value)
+    if isinstance(value, datetime):
+        return value.isoformat()
+    return value
+
+
+# -- analyses -------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Analyses:
+    """Sec. IV-E over the kept trials of one campaign."""
+
+    n_kept: int
+    sse: list[float]
+    ape: list[float]
+    seqs: list[int]
+    taus: dict[str, float]
+    partitions: dict[str, list[float]]
+    #: ``{N: {approach: (mean, std)}}``, N = 1..executions_per_trial
+    bootstrap: dict[int, dict[str, tuple[float, float]]]
+
+
+# Bootstraps take ~1 s of CPU whatever the size (100 resamples x N x 3 SciPy calls), and a live
+# page polls every 2 s: keep results until the campaign's completed trials change.
+_CACHE: OrderedDict[tuple[Any, ...], Analyses] = OrderedDict()
+_CACHE_SIZE = 32
+_CACHE_LOCK = threading.Lock()
+
+
+def _kept(trials: Sequence[TrialRow]) -> list[TrialRow]:
+    out = []
+    for t in trials:
+        if t.state != "completed" or t.dropped:
+            continue
+        if all(_finite(t.metrics.get(f)) is not None for f in ("sse", "ape", "sol", "aol")):
+            out.append(t)
+    return out
+
+
+def analyses(
+    store_key: Any,
+    c: CampaignRow,
+    completed: Sequence[TrialRow],
+    executions: Callable[[], Sequence[ExecutionRow]],
+    *,
+    resamples: int = BOOTSTRAP_RESAMPLES,
+) -> Analyses | None:
+    """The analyses of ``completed`` trials, or None with fewer than two kept trials.
+
+    ``executions()`` is only called (the per-execution rows are only read) when the result is
+    not cached; ``store_key`` tells databases apart in the cache.
+    """
+    kept = _kept(completed)
+    if len(kept) < 2:
+        return None
+    key = (store_key, c.id, len(kept), max(t.id for t in kept), resamples,
+           max(t.completed_at for t in kept if t.completed_at is not None))
+    with _CACHE_LOCK:
+        hit = _CACHE.get(key)
+        if hit is not None:
+            _CACHE.move_to_end(key)
+            return hit
+    means = {f: np.array([float(t.metrics[f]) for t in kept]) for f in ("sse", "ape", "sol", "aol")}
+    taus = analysis.taus(means)
+    parts = analysis.partitions(means, PARTITION_RS)
+    boot: dict[int, dict[str, tuple[float, float]]] = {}
+    n_exec = c.executions_per_trial
+    if n_exec >= 1:
+        per = _per_execution(kept, executions(), n_exec)
+        boot = analysis.bootstrap_taus(
+            per, range(1, n_exec + 1), resamples, np.random.default_rng(c.seed + 1)
+        )
+    result = Analyses(
+        n_kept=len(kept), sse=means["sse"].tolist(), ape=means["ape"].tolist(),
+        seqs=[t.seq for t in kept], taus=taus,
+        partitions={k: v.tolist() for k, v in parts.items()}, bootstrap=boot,
+    )
+    with _CACHE_LOCK:
+        _CACHE[key] = result
+        while len(_CACHE) > _CACHE_SIZE:
+            _CACHE.popitem(last=False)
+    return result
+
+
+def _per_execution(
+    kept: Sequence[TrialRow], rows: Iterable[ExecutionRow], n_exec: int
+) -> ExecutionMetrics:
+    """Metrics shaped (K, N) of the kept trials; NaN where a value is undefined."""
+    index = {t.id: k for k, t in enumerate(kept)}
+    arrays = {f: np.full((len(kept), n_exec), np.nan) for f in ("sse", "ape", "sol", "aol")}
+    n_obs = np.zeros((len(kept), n_exec))
+    for e in rows:
+        k = index.get(e.trial_id)
+        if k is None or not 0 <= e.index < n_exec:
+            continue
+        for f in ("sse", "ape", "sol", "aol"):
+            v = getattr(e, f)
+            if v is not None:
+                arrays[f][k, e.index] = v
+        n_obs[k, e.index] = e.n_obs
+    return ExecutionMetrics(n_obs=n_obs, **arrays)
+
+
+def best_so_far(objective: str, values: Sequence[float | None]) -> list[float | None]:
+    """Running best of raw objective values (min, or max for SOL/AOL); None before the first."""
+    maximise = objectives.parse_objective(objective).maximise
+    out: list[float | None] = []
+    best: float | None = None
+    for v in values:
+        if v is not None and (best is None or (v > best if maximise else v < best)):
+            best = v
+        out.append(best)
+    return out
+
+
+# -- the verdict ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """Outcome of :func:`verdict`: ``better``, ``as_good``, ``worse``, ``inconclusive`` or
+    ``pending`` (a validation is missing or unfinished)."""
+
+    outcome: str
+    headline: str
+    detail: str
+    margin: float
+    mean_a: float | None = None
+    mean_b: float | None = None
+    diff: float | None = None
+    diff_ci95: tuple[float, float] | None = None
+    ratio: float | None = None
+    df: float | None = None
+    p_value: float | None = None
+
+
+def welch(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float, float, float]:
+    """Welch's t for mean(a) - mean(b): ``(diff, ci_low, ci_high, df, two-sided p)``, 95%."""
+    x, y = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    va, vb = x.var(ddof=1) / len(x), y.var(ddof=1) / len(y)
+    diff = float(x.mean() - y.mean())
+    se = math.sqrt(va + vb)
+    if se == 0.0:
+        return diff, diff, diff, math.inf, 0.0 if diff else 1.0
+    df = (va + vb) ** 2 / (va**2 / (len(x) - 1) + vb**2 / (len(y) - 1))
+    half = float(stats.t.ppf(0.975, df)) * se
+    p = float(2 * stats.t.sf(abs(diff) / se, df))
+    return diff, diff - half, diff + half, float(df), p
+
+
+def verdict(
+    a: Sequence[float] | None,
+    b: Sequence[float] | None,
+    *,
+    margin: float = DEFAULT_MARGIN,
+    label_a: str = "A",
+    label_b: str = "B",
+) -> Verdict:
+    """Is A as good as B? From the per-execution SSE of their validations (lower is better).
+
+    The rule, a non-inferiority test on Welch's 95% interval [lo, hi] of the difference of
+    mean SSE ``d = mean_A - mean_B``, with margin ``δ = margin · mean_B`` (10% by default):
+
+    * ``better``: hi < 0, A's mean SSE is lower with 95% confidence;
+    * ``as_good``: hi ≤ δ, A's mean SSE is at most ``margin`` above B's with 95% confidence
+      (this includes a difference too small to tell from zero, if the interval is narrow);
+    * ``worse``: lo > δ, A's mean SSE is more than ``margin`` above B's with 95% confidence;
+    * ``inconclusive``: otherwise (the interval straddles δ); more executions narrow it;
+    * ``pending``: either side has fewer than two SSE values.
+    """
+    pct = f"{100 * margin:g}%"
+    if a is None or b is None or len(a) < 2 or len(b) < 2:
+        missing = [n for n, v in ((label_a, a), (label_b, b)) if v is None or len(v) < 2]
+        return Verdict(
+            "pending", "No verdict yet",
+            f"Validation SSE is still missing for {' and '.join(missing)}: the verdict needs "
+            "a finished validation (at least 2 executions) of both campaigns.",
+            margin,
+        )
+    mean_a, mean_b = float(np.mean(a)), float(np.mean(b))
+    diff, lo, hi, df, p = welch(a, b)
+    delta = margin * mean_b
+    ratio = mean_a / mean_b if mean_b else None
+    if ratio is None:
+        relation = "compared with"
+    else:
+        relation = (f"{fmt_pct(abs(ratio - 1.0))} {'higher' if ratio >= 1 else 'lower'} than")
+    interval = f"[{fmt(lo, 3)}, {fmt(hi, 3)}]"
+    common = (
+        f"Mean SSE {fmt(mean_a)} ({label_a}) vs {fmt(mean_b)} ({label_b}): {label_a}'s is "
+        f"{relation} {label_b}'s. The 95% Welch interval of the difference is {interval}; "
+        f"the margin is +{fmt(delta, 3)} ({pct} of {label_b}'s mean)."
+    )
+    if hi < 0:
+        outcome, headline = "better", f"{label_a} is better than {label_b}"
+    elif hi <= delta:
+        outcome, headline = "as_good", f"{label_a} is as good as {label_b}"
+        if lo > 0:
+            common += f" {label_b} is slightly but significantly better, by less than {pct}."
+    elif lo > delta:
+        outcome, headline = "worse", f"{label_a} is worse than {label_b}"
+    else:
+        outcome, headline = "inconclusive", f"Inconclusive: {label_a} vs {label_b}"
+        common += (f" The interval straddles the margin, so the data cannot tell whether "
+                   f"{label_a} is within {pct} of {label_b}; validate with more executions.")
+    return Verdict(outcome, headline, common, margin, mean_a, mean_b, diff, (lo, hi), ratio,
+                   df, p)
+
+
+# -- figures --------------------------------------------------------------------------------
+
+
+def _layout(title: str, xtitle: str, ytitle: str, **extra: Any) -> dict[str, Any]:
+    layout: dict[str, Any] = {
+        "title": {"text": title, "font": {"size": 14}, "x": 0.02, "xanchor": "left"},
+        "xaxis": {"title": {"text": xtitle}, "gridcolor": "#e5e5e5", "zeroline": False},
+        "yaxis": {"title": {"text": ytitle}, "gridcolor": "#e5e5e5", "zeroline": False},
+        "margin": {"l": 70, "r": 20, "t": 36, "b": 96},
+        "height": 380,
+        "paper_bgcolor": "#ffffff",
+        "plot_bgcolor": "#ffffff",
+        "font": {"family": "system-ui, -apple-system, Segoe UI, Roboto, sans-serif", "size": 12},
+        # Below the axis title: above the plot it collides with the title in narrow columns.
+        "legend": {"orientation": "h", "x": 0, "xanchor": "left", "y": -0.3, "yanchor": "top"},
+        "hovermode": "closest",
+    }
+    for axis in ("xaxis", "yaxis"):
+        layout[axis].update(extra.pop(axis, {}))
+        if layout[axis].get("type") == "log":
+            # Plotly labels the ticks within one decade with bare digits (2, 3, 5); say 0.02.
+            layout[axis].setdefault("tickformat", ".2~g")
+    layout.update(extra)
+    if layout.get("showlegend") is False:
+        layout["margin"]["b"], layout["height"] = 56, 340
+    return layout
+
+
+def _log_ok(values: Iterable[float | None]) -> bool:
+    vals = [v for v in values if v is not None]
+    return bool(vals) and all(v > 0 for v in vals)
+
+
+def convergence_figure(c: CampaignRow, completed: Sequence[TrialRow],
+                       color: str = COLORS["ape"]) -> dict[str, Any]:
+    """Objective of each completed trial (completion order) and the best so far: 2 traces."""
+    obj = objectives.parse_objective(c.objective)
+    xs = list(range(1, len(completed) + 1))
+    values: list[float | None] = []
+    for t in completed:
+        v = _finite(t.objective_value)
+        values.append(None if t.dropped or not objectives.is_valid_raw(obj, v) else v)
+    best = best_so_far(c.objective, values)
+    pts = [(x, v, t.seq) for x, v, t in zip(xs, values, completed, strict=True) if v is not None]
+    name = obj.value.upper()
+    log = not obj.maximise and _log_ok(values)
+    data = [
+        {
+            "type": "scatter", "mode": "markers", "name": f"{name} of each trial",
+            "x": [p[0] for p in pts], "y": [p[1] for p in pts],
+            "text": [f"trial {p[2]}" for p in pts],
+            "hovertemplate": "%{text}<br>" + name + " %{y:.4g}<extra></extra>",
+            "marker": {"color": color, "size": 6, "opacity": 0.7},
+        },
+        {
+            "type": "scatter", "mode": "lines", "name": "best so far", "x": xs, "y": best,
+            "line": {"color": "#d62728", "width": 2, "shape": "hv"},
+            "hovertemplate": "best %{y:.4g}<extra></extra>",
+        },
+    ]
+    better = "higher" if obj.maximise else "lower"
+    layout = _layout(
+        f"Convergence: trial {name} ({better} is better)", "trials completed", f"trial mean {name}",
+        yaxis={"type": "log" if log else "linear"},
+    )
+    return {"data": data, "layout": layout}
+
+
+def ape_sse_figure(an: Analyses) -> dict[str, Any]:
+    """APE against SSE of each kept trial, log-log: 1 trace."""
+    data = [{
+        "type": "scatter", "mode": "markers", "name": "trials",
+        "x": an.sse, "y": an.ape, "text": [f"trial {s}" for s in an.seqs],
+        "hovertemplate": "%{text}<br>SSE %{x:.4g}<br>APE %{y:.4g}<extra></extra>",
+        "marker": {"color": COLORS["ape"], "size": 6, "opacity": 0.7},
+    }]
+    log = _log_ok(an.sse) and _log_ok(an.ape)
+    kind = "log" if log else "linear"
+    layout = _layout(
+        f"APE against SSE ({an.n_kept} trials, τ-b {fmt_tau(an.taus['ape'])})",
+        "trial mean SSE (ground truth)", "trial mean APE",
+        xaxis={"type": kind}, yaxis={"type": kind}, showlegend=False,
+    )
+    return {"data": data, "layout": layout}
+
+
+def partition_figure(an: Analyses) -> dict[str, Any]:
+    """Fig. 4: mean SSE of the top 1 - r trials by each approach: 4 traces (SSE, APE, SOL, AOL)."""
+    data = []
+    for name in ("sse", "ape", "sol", "aol"):
+        data.append({
+            "type": "scatter", "mode": "lines+markers", "name": LABELS[name],
+            "x": list(PARTITION_RS), "y": an.partitions[name],
+            "line": {"color": COLORS[name], "dash": "dash" if name == "sse" else "solid"},
+            "marker": {"size": 5},
+            "hovertemplate": LABELS[name] + "<br>r %{x}<br>mean SSE %{y:.4g}<extra></extra>",
+        })
+    values = [v for curve in an.partitions.values() for v in curve]
+    layout = _layout(
+        "r-partitions: mean SSE of the top 1 − r trials by each approach",
+        "partition r (top 1 − r of the trials kept)", "mean SSE",
+        yaxis={"type": "log" if _log_ok(values) else "linear"},
+    )
+    return {"data": data, "layout": layout}
+
+
+def bootstrap_figure(an: Analyses) -> dict[str, Any]:
+    """Fig. 3: mean τ-b over bootstrap datasets against N, ±3σ bands: 6 traces (3 bands first)."""
+    ns = sorted(an.bootstrap)
+    bands, lines = [], []
+    for a in analysis.APPROACHES:
+        mean = [an.bootstrap[n][a][0] for n in ns]
+        std = [an.bootstrap[n][a][1] for n in ns]
+        hi = [m + 3 * s for m, s in zip(mean, std, strict=True)]
+        lo = [m - 3 * s for m, s in zip(mean, std, strict=True)]
+        bands.append({
+            "type": "scatter", "mode": "lines", "name": f"{LABELS[a]} ±3σ", "x": ns + ns[::-1],
+            "y": hi + lo[::-1], "fill": "toself", "fillcolor": _rgba(COLORS[a], 0.15),
+            "line": {"width": 0}, "hoverinfo": "skip", "showlegend": False,
+        })
+        lines.append({
+            "type": "scatter", "mode": "lines+markers", "name": LABELS[a], "x": ns, "y": mean,
+            "line": {"color": COLORS[a]}, "customdata": std,
+            "hovertemplate": LABELS[a] + "<br>N %{x}<br>τ %{y:.3f} ± %{customdata:.3f}"
+            "<extra></extra>",
+        })
+    layout = _layout(
+        f"Bootstrap τ-b against N ({BOOTSTRAP_RESAMPLES} resamples per N)",
+        "executions per trial N", "Kendall τ-b vs mean SSE",
+        xaxis={"dtick": 1}, yaxis={"range": [-1.05, 1.05]},
+    )
+    return {"data": bands + lines, "layout": layout}
+
+
+def validation_figure(sides: Sequence[tuple[str, ValidationView | None, str]]) -> dict[str, Any]:
+    """Per-execution SSE of each validation as a box with every point: one trace per side."""
+    data = []
+    values_all: list[float] = []
+    for label, v, color in sides:
+        values = [] if v is None else [x for x in v.sse if x is not None]
+        values_all.extend(values)
+        data.append({
+            "type": "box", "name": label, "y": values, "boxpoints": "all", "jitter": 0.5,
+            "pointpos": 0, "boxmean": True, "marker": {"color": color, "size": 5},
+            "line": {"color": color}, "hovertemplate": "SSE %{y:.4g}<extra>" + label + "</extra>",
+        })
+    spread = (max(values_all) / min(values_all)) if _log_ok(values_all) else 1.0
+    layout = _layout(
+        "Validation: SSE of fresh executions of the best θ", "", "SSE per execution",
+        yaxis={"type": "log" if spread > 30 else "linear"}, showlegend=False,
+    )
+    return {"data": data, "layout": layout}
+
+
+def _rgba(hex_color: str, alpha: float) -> str:
+    r, g, b = (int(hex_color[i : i + 2], 16) for i in (1, 3, 5))
+    return f"rgba({r},{g},{b},{alpha})"
+
+
+# -- one campaign ---------------------------------------------------------------------------
+
+
+def _label(c: CampaignRow) -> str:
+    return f"{c.objective.upper()}-tuned (#{c.id})"
+
+
+def _params_rows(space: ParamSpace, params: Mapping[str, Any] | None) -> list[dict[str, Any]]:
+    rows = []
+    for spec in space.specs:
+        value = None if params is None else params.get(spec.name)
+        rows.append({
+            "name": spec.name, "unit": spec.unit or "—", "description": spec.description,
+            "low": spec.low, "high": spec.high, "value": value,
+        })
+    return rows
+
+
+def _validation_out(v: ValidationView | None) -> dict[str, Any] | None:
+    if v is None:
+        return None
+    return {
+        "campaign_id": v.campaign_id, "validation_id": v.validation.id, "status": v.status,
+        "trial_id": v.trial_id, "trial_seq": v.trial_seq, "theta": v.theta, "params": v.params,
+        "executions": v.executions, "executions_recorded": v.executions_recorded,
+        "sse": v.sse, "sse_mean": v.sse_mean, "sse_std": v.sse_std,
+        "sse_ci95": None if v.sse_ci95 is None else list(v.sse_ci95), "agents": v.agents,
+        "created_at": v.validation.created_at, "finished_at": v.validation.finished_at,
+    }
+
+
+def _validation_display(v: ValidationView | None) -> dict[str, str]:
+    if v is None:
+        return {"val.status": "not started", "val.mean": DASH, "val.ci": DASH, "val.n": DASH,
+                "val.std": DASH, "val.trial": DASH, "val.progress": DASH, "val.agents": DASH}
+    ci = DASH if v.sse_ci95 is None else f"{fmt(v.sse_ci95[0])} .. {fmt(v.sse_ci95[1])}"
+    return {
+        "val.status": v.status, "val.mean": fmt(v.sse_mean), "val.ci": ci, "val.n": str(v.n),
+        "val.std": fmt(v.sse_std), "val.trial": str(v.trial_seq),
+        "val.progress": f"{v.executions_recorded} / {v.executions}",
+        "val.agents": ", ".join(v.agents) or DASH,
+    }
+
+
+def campaign_report(
+    engine: Engine, campaign_id: int, *, resamples: int = BOOTSTRAP_RESAMPLES
+) -> dict[str, Any]:
+    """Everything ``/campaigns/{id}`` shows (module docstring). NotFound for unknown ids,
+    NotACampaign for a validation's id."""
+    view = engine.get_campaign(campaign_id)
+    c = view.campaign
+    if c.kind == VALIDATION:
+        raise NotACampaign(c.id, int(c.parent_id or 0))
+    trials = engine.list_trials(c.id)
+    completed = sorted(
+        (t for t in trials if t.state == "completed"),
+        key=lambda t: (t.completed_at is None, t.completed_at, t.id),
+    )
+    an = analyses(
+        id(engine.store), c, completed,
+        lambda: engine.store.list_campaign_executions(c.id), resamples=resamples,
+    )
+    validation = engine.get_validation(c.id)
+    space = space_for(c.system)
+    best = view.best
+    rows = _params_rows(space, None if best is None else best.params)
+
+    display: dict[str, str] = {
+        "name": c.name, "id": str(c.id), "status": c.status, "system": c.system,
+        "context": c.context, "objective": c.objective.upper(), "strategy": c.strategy,
+        "budget": str(c.budget), "executions_per_trial": str(c.executions_per_trial),
+        "parallel_trials": str(c.parallel_trials), "seed": str(c.seed),
+        "created_at": fmt_time(c.created_at), "finished_at": fmt_time(c.finished_at),
+        "error": c.error or "", "label": _label(c),
+    }
+    display.update(_progress_display(view))
+    display.update({
+        "best.value": DASH if best is None else fmt(best.value),
+        "best.seq": DASH if best is None else str(best.seq),
+        "best.sse": DASH if best is None else fmt(best.metrics.get("sse")),
+        "best.ape": DASH if best is None else fmt(best.metrics.get("ape")),
+    })
+    for row in rows:
+        display[f"param.{row['name']}"] = fmt(row["value"])
+    display.update({
+        "gt.n": str(0 if an is None else an.n_kept),
+        "tau.ape": fmt_tau(None if an is None else an.taus["ape"]),
+        "tau.sol": fmt_tau(None if an is None else an.taus["sol"]),
+        "tau.aol": fmt_tau(None if an is None else an.taus["aol"]),
+    })
+    display.update(_validation_display(validation))
+    display["updated"] = datetime.now(UTC).strftime("%H:%M:%S")
+
+    figures: dict[str, Any] = {"convergence": convergence_figure(c, completed)}
+    if an is not None:
+        figures["ape_sse"] = ape_sse_figure(an)
+        figures["partition"] = partition_figure(an)
+        if an.bootstrap:
+            figures["bootstrap"] = bootstrap_figure(an)
+    if validation is not None:
+        figures["validation"] = validation_figure([(_label(c), validation, COLORS["ape"])])
+
+    active = c.status in ACTIVE_STATUSES
+    val_active = validation is not None and validation.status in ACTIVE_STATUSES
+    flags = {
+        "active": active, "live": active or val_active, "has_trials": bool(completed),
+        "no_trials": not completed, "has_best": best is not None,
+        "has_gt": an is not None, "no_gt": an is None and bool(completed),
+        "has_bootstrap": an is not None and bool(an.bootstrap),
+        "has_validation": validation is not None, "no_validation": validation is None,
+        "validation_active": val_active,
+        "can_validate": not active and best is not None and (
+            validation is None or validation.status in ("cancelled", "failed")),
+        "cancelled": c.status == "cancelled", "failed": c.status == "failed",
+        "has_error": bool(c.error),
+    }
+    return json_safe({
+        "kind": "campaign",
+        "campaign": _campaign_raw(view),
+        "best": None if best is None else {
+            "trial_id": best.trial_id, "seq": best.seq, "theta": best.theta,
+            "params": best.params, "objective": best.objective, "value": best.value,
+            "metrics": best.metrics,
+        },
+        "params": rows,
+        "tau": None if an is None else an.taus,
+        "validation": _validation_out(validation),
+        "display": display,
+        "flags": flags,
+        "figures": figures,
+        "urls": {
+            "page": f"/campaigns/{c.id}", "api": f"/api/campaigns/{c.id}/report",
+            "rest": f"/api/campaigns/{c.id}", "validate": f"/api/campaigns/{c.id}/validate",
+        },
+        "generated_at": datetime.now(UTC),
+    })
+
+
+def _campaign_raw(view: CampaignView) -> dict[str, Any]:
+    c, p = view.campaign, view.progress
+    return {
+        "id": c.id, "name": c.name, "system": c.system, "context": c.context,
+        "objective": c.objective, "strategy": c.strategy, "budget": c.budget,
+        "executions_per_trial": c.executions_per_trial, "parallel_trials": c.parallel_trials,
+        "seed": c.seed, "status": c.status, "error": c.error, "created_at": c.created_at,
+        "finished_at": c.finished_at,
+        "progress": {
+            "trials_completed": p.trials_completed, "budget": p.budget, "fraction": p.fraction,
+            "trials_dropped": p.trials_dropped, "trials_queued": p.trials_queued,
+            "trials_leased": p.trials_leased, "executions_recorded": p.executions_recorded,
+            "executions_total": p.executions_total,
+        },
+    }
+
+
+def _progress_display(view: CampaignView) -> dict[str, str]:
+    p = view.progress
+    return {
+        "progress.trials": f"{p.trials_completed} / {p.budget}",
+        "progress.pct": f"{100 * p.fraction:.0f}%",
+        "progress.executions": f"{p.executions_recorded} / {p.executions_total}",
+        "progress.queued": str(p.trials_queued), "progress.leased": str(p.trials_leased),
+        "progress.dropped": str(p.trials_dropped),
+    }
+
+
+# -- two campaigns --------------------------------------------------------------------------
+
+
+def compare_report(
+    engine: Engine, a_id: int, b_id: int, *, margin: float = DEFAULT_MARGIN,
+    resamples: int = BOOTSTRAP_RESAMPLES,
+) -> dict[str, Any]:
+    """Everything ``/compare?a=..&b=..`` shows: both campaigns, the parameter table with
+    differences (Table III style), both validations and the verdict."""
+    if not 0 < margin < 10:
+        raise ValueError(f"margin must be in (0, 10), got {margin}")
+    ra = campaign_report(engine, a_id, resamples=resamples)
+    rb = campaign_report(engine, b_id, resamples=resamples)
+    ca, cb = ra["campaign"], rb["campaign"]
+    label_a, label_b = ra["display"]["label"], rb["display"]["label"]
+    va, vb = engine.get_validation(a_id), engine.get_validation(b_id)
+
+    display: dict[str, str] = {}
+    flags: dict[str, bool] = {}
+    figures: dict[str, Any] = {}
+    for side, r in (("a", ra), ("b", rb)):
+        display.update({f"{side}.{k}": v for k, v in r["display"].items()})
+        flags.update({f"{side}.{k}": v for k, v in r["flags"].items()})
+        for name, fig in r["figures"].items():
+            figures[f"{side}.{name}"] = fig
+    # The convergence plots side by side get their side's colour.
+    for side in ("a", "b"):
+        figures[f"{side}.convergence"]["data"][0]["marker"]["color"] = SIDE_COLORS[side]
+
+    same_system = ca["system"] == cb["system"]
+    rows: list[dict[str, Any]] = []
+    if same_system:
+        space = space_for(ca["system"])
+        pa = (ra["best"] or {}).get("params") or {}
+        pb = (rb["best"] or {}).get("params") or {}
+        for spec in space.specs:
+            xa, xb = _finite(pa.get(spec.name)), _finite(pb.get(spec.name))
+            diff = None if xa is None or xb is None else xa - xb
+            rel = None if diff is None else diff / (spec.high - spec.low)
+            rows.append({"name": spec.name, "unit": spec.unit or "—", "a": pa.get(spec.name),
+                         "b": pb.get(spec.name), "diff": diff, "diff_range": rel})
+            display[f"diff.{spec.name}"] = fmt(diff) if diff is None or diff == 0 else (
+                f"{diff:+.4g}")
+            display[f"diff_range.{spec.name}"] = fmt_pct(rel)
+
+    sse_a = None if va is None or not va.complete else [x for x in va.sse if x is not None]
+    sse_b = None if vb is None or not vb.complete else [x for x in vb.sse if x is not None]
+    v = verdict(sse_a, sse_b, margin=margin, label_a=label_a, label_b=label_b)
+    display.update({
+        "verdict.outcome": v.outcome, "verdict.headline": v.headline,
+        "verdict.detail": v.detail, "verdict.margin": fmt_pct(margin, 0),
+        "verdict.diff": fmt(v.diff), "verdict.ratio": DASH if v.ratio is None else fmt_pct(
+            v.ratio - 1.0),
+        "verdict.ci": DASH if v.diff_ci95 is None else
+        f"{fmt(v.diff_ci95[0])} .. {fmt(v.diff_ci95[1])}",
+        "verdict.p": DASH if v.p_value is None else fmt(v.p_value, 3),
+        "verdict.df": DASH if v.df is None else fmt(v.df, 3),
+        "label.a": label_a, "label.b": label_b, "updated": ra["display"]["updated"],
+    })
+    figures["validation"] = validation_figure(
+        [(label_a, va, SIDE_COLORS["a"]), (label_b, vb, SIDE_COLORS["b"])]
+    )
+    flags.update({
+        "live": ra["flags"]["live"] or rb["flags"]["live"],
+        "same_system": same_system, "different_system": not same_system,
+        "different_context": same_system and ca["context"] != cb["context"],
+        "has_any_validation": va is not None or vb is not None,
+        "verdict_pending": v.outcome == "pending", "has_verdict": v.outcome != "pending",
+    })
+    raw = ("campaign", "best", "params", "tau", "validation")
+    return json_safe({
+        "kind": "compare",
+        "margin": margin,
+        # Display strings, flags and figures of both sides are above under "a." / "b.".
+        "a": {k: ra[k] for k in raw}, "b": {k: rb[k] for k in raw},
+        "params": rows,
+        "verdict": {
+            "outcome": v.outcome, "headline": v.headline, "detail": v.detail,
+            "margin": v.margin, "mean_a": v.mean_a, "mean_b": v.mean_b, "diff": v.diff,
+            "diff_ci95": None if v.diff_ci95 is None else list(v.diff_ci95),
+            "ratio": v.ratio, "df": v.df, "p_value": v.p_value,
+        },
+        "display": display,
+        "flags": flags,
+        "figures": figures,
+        "urls": {
+            "page": f"/compare?a={a_id}&b={b_id}",
+            "api": f"/api/compare?a={a_id}&b={b_id}&margin={margin:g}",
+            "a": f"/campaigns/{a_id}", "b": f"/campaigns/{b_id}",
+        },
+        "generated_at": datetime.now(UTC),
+    })
+
+
+# -- the list -------------------------------------------------------------------------------
+
+
+def index_report(engine: Engine) -> dict[str, Any]:
+    """The campaign list of ``/``: status, progress, best value, validation, compare links."""
+    rows = []
+    views = engine.list_campaigns()
+    for view in views:
+        c = view.campaign
+        best = engine.store.best_trial(c.id)
+        val = engine.get_validation(c.id)
+        rows.append({
+            "id": c.id, "name": c.name, "system": c.system, "context": c.context,
+            "objective": c.objective, "strategy": c.strategy, "status": c.status,
+            "progress": f"{view.progress.trials_completed} / {view.progress.budget}",
+            "best": None if best is None else fmt(best.objective_value),
+            "best_seq": None if best is None else best.seq,
+            "validation": None if val is None else (
+                f"{fmt(val.sse_mean)} ({val.n})" if val.complete else val.status),
+            "created_at": fmt_time(c.created_at),
+        })
+    pairs = suggested_pairs(views)
+    return json_safe({"kind": "index", "campaigns": rows, "pairs": pairs,
+                      "flags": {"live": any(v.campaign.status in ACTIVE_STATUSES for v in views)},
+                      "display": {}, "figures": {}, "urls": {"api": None},
+                      "generated_at": datetime.now(UTC)})
+
+
+def suggested_pairs(views: Sequence[CampaignView]) -> list[dict[str, Any]]:
+    """For each ground-truth-free campaign, the newest SSE campaign on the same system and
+    context: the comparison the product is about."""
+    sse: dict[tuple[str, str], CampaignRow] = {}
+    for v in views:
+        c = v.campaign
+        if c.objective == objectives.Objective.SSE.value:
+            sse[(c.system, c.context)] = c  # views are oldest first: the newest wins
+    pairs = []
+    for v in views:
+        c = v.campaign
+        ref = sse.get((c.system, c.context))
+        if c.objective != objectives.Objective.SSE.value and ref is not None:
+            pairs.append({"a": c.id, "b": ref.id,
+                          "label": f"#{c.id} {c.objective.upper()} vs #{ref.id} SSE "
+                                   f"({c.system}/{c.context})"})
+    return pairs
+
+
+# -- rendering ------------------------------------------------------------------------------
+
+
+@lru_cache(maxsize=1)
+def _environment() -> Any:
+    from jinja2 import Environment, FileSystemLoader, select_autoescape
+
+    env = Environment(
+        loader=FileSystemLoader(str(TEMPLATES)),
+        autoescape=select_autoescape(("html",)),
+        trim_blocks=True,
+        lstrip_blocks=True,
+    )
+    return env
+
+
+@lru_cache(maxsize=1)
+def plotly_js_path() -> Path:
+    """The plotly.min.js bundled with the installed plotly package (served offline)."""
+    import plotly
+
+    path = Path(plotly.__file__).parent / "package_data" / "plotly.min.js"
+    if not path.is_file():
+        raise FileNotFoundError(f"plotly.min.js not found at {path}; reinstall plotly")
+    return path
+
+
+@lru_cache(maxsize=1)
+def _inline_assets() -> tuple[str, str, str]:
+    return (
+        (STATIC / "style.css").read_text(),
+        plotly_js_path().read_text(),
+        (STATIC / "report.js").read_text(),
+    )
+
+
+def data_json(data: Mapping[str, Any]) -> str:
+    """``data`` as JSON that is safe inside a ``<script>`` element."""
+    text = json.dumps(data, separators=(",", ":"), allow_nan=False)
+    return text.replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026")
+
+
+def render(template: str, data: Mapping[str, Any], *, standalone: bool = False,
+           status: str | None = None, **extra: Any) -> str:
+    """HTML of ``template`` for report ``data``.
+
+    ``standalone``: one self-contained file: CSS, plotly.js, the page script and the data
+    inline, no links back to a server, no polling.
+    """
+    if standalone:
+        data = _standalone(data)
+        css, plotly_js, page_js = _inline_assets()
+    else:
+        css = plotly_js = page_js = None
+    return _environment().get_template(template).render(
+        d=data, data_json=data_json(data), standalone=standalone, inline_css=css,
+        inline_plotly=plotly_js, inline_js=page_js, status=status, **extra,
+    )
+
+
+def _standalone(data: Mapping[str, Any]) -> dict[str, Any]:
+    """A copy of ``data`` that never polls and links nowhere."""
+    out = dict(data)
+    out["urls"] = {k: None for k in (data.get("urls") or {})}
+    flags = dict(out.get("flags") or {})
+    flags["live"] = False
+    out["flags"] = flags
+    return out
