@@ -1,0 +1,290 @@
+"""The web report's data (``service.report``), its pages over HTTP, and ``apetune report``.
+
+Browser rendering is tested in tests/browser; here: the verdict rule, the analyses against
+``tuner.analysis``, pages for every campaign state (never a 500), 404 pages, and the
+self-contained file written from a database and from a running server.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import socket
+import threading
+import time
+import warnings
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import uvicorn
+from scipy import stats
+from typer.testing import CliRunner
+
+from service import report
+from service.api import create_app
+from service.cli import app as cli_app
+from service.engine import AgentInfo, CampaignSpec, Engine, ExecutionReport
+from tuner import analysis
+
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore")
+    from starlette.testclient import TestClient
+
+pytestmark = pytest.mark.filterwarnings("ignore:Using `httpx` with `starlette.testclient`")
+
+RunExecution = Callable[..., dict[str, float]]
+
+
+# -- the verdict ----------------------------------------------------------------------------
+
+
+def test_welch_matches_scipy() -> None:
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(1.0, 0.1, 30), rng.normal(1.05, 0.2, 20)
+    diff, lo, hi, df, p = report.welch(a, b)
+    ref = stats.ttest_ind(a, b, equal_var=False)
+    assert p == pytest.approx(ref.pvalue)
+    ci = ref.confidence_interval(0.95)
+    assert (lo, hi) == pytest.approx((ci.low, ci.high))
+    assert diff == pytest.approx(a.mean() - b.mean()) and df == pytest.approx(ref.df)
+
+
+@pytest.mark.parametrize(
+    ("mean_a", "outcome"),
+    [(0.80, "better"), (1.00, "as_good"), (1.04, "as_good"), (1.30, "worse"),
+     (1.10, "inconclusive")],
+)
+def test_verdict_outcomes(mean_a: float, outcome: str) -> None:
+    rng = np.random.default_rng(1)
+    b = 1.0 + 0.02 * rng.standard_normal(30)
+    b = b - b.mean() + 1.0
+    a = (b - 1.0) + mean_a  # same spread, shifted mean
+    v = report.verdict(list(a), list(b), margin=0.10, label_a="APE", label_b="SSE")
+    assert v.outcome == outcome, v
+    lo, hi = v.diff_ci95  # type: ignore[misc]
+    delta = 0.10 * 1.0
+    rule = {"better": hi < 0, "as_good": 0 <= hi <= delta or hi < 0, "worse": lo > delta,
+            "inconclusive": lo <= delta < hi}
+    assert rule[outcome]
+    assert "APE" in v.headline and "SSE" in v.detail
+
+
+def test_verdict_wide_interval_is_inconclusive_and_missing_data_pending() -> None:
+    v = report.verdict([1.0, 2.0, 0.5], [1.0, 1.5, 0.7])
+    assert v.outcome == "inconclusive" and "more executions" in v.detail
+    assert report.verdict(None, [1.0, 2.0]).outcome == "pending"
+    assert report.verdict([1.0], [1.0, 2.0]).outcome == "pending"
+    same = report.verdict([1.0, 1.0], [1.0, 1.0])  # zero variance: d = 0, no interval width
+    assert same.outcome == "as_good" and same.diff == 0
+
+
+def test_fmt_and_json_safe() -> None:
+    assert report.fmt(None) == report.fmt(float("nan")) == "—"
+    assert report.fmt(3) == "3" and report.fmt(0.000123456) == "0.0001235"
+    assert report.fmt_tau(0.81234) == "0.812"
+    safe = report.json_safe({"x": [np.float64("nan"), np.int64(2), np.bool_(True)]})
+    assert json.dumps(safe, allow_nan=False) == '{"x": [null, 2, true]}'
+
+
+def test_best_so_far() -> None:
+    assert report.best_so_far("ape", [3.0, None, 2.0, 4.0]) == [3.0, 3.0, 2.0, 2.0]
+    assert report.best_so_far("aol", [None, 1.0, 0.5, 2.0]) == [None, 1.0, 1.0, 2.0]
+
+
+# -- data and pages of real campaigns -------------------------------------------------------
+
+
+def _drive(engine: Engine, agent: AgentInfo, run_execution: RunExecution, cid: int,
+           max_jobs: int | None = None) -> None:
+    jobs = 0
+    for _ in range(400):
+        engine.step()
+        if engine.store.get_campaign(cid).status not in ("pending", "running"):
+            return
+        job = engine.pull_job(agent)
+        if job is None:
+            continue
+        for i, seed in zip(job.executions, job.seeds, strict=True):
+            engine.report_execution(ExecutionReport(
+                job.job_id, job.trial_id, i, run_execution(job.context, job.theta, seed),
+                agent.name))
+        jobs += 1
+        if max_jobs is not None and jobs >= max_jobs:
+            return
+    raise AssertionError("campaign did not finish")
+
+
+def _spec(**kw: object) -> CampaignSpec:
+    values: dict[str, object] = dict(name="r", system="sim", model="DNRC", objective="ape",
+                                     strategy="random", budget=6, executions_per_trial=3,
+                                     parallel_trials=2, seed=1)
+    values.update(kw)
+    return CampaignSpec(**values)  # type: ignore[arg-type]
+
+
+@pytest.fixture
+def filled(engine: Engine, sim_agent: AgentInfo, run_execution: RunExecution) -> dict[str, int]:
+    """APE and SSE campaigns, both validated; a running, an empty and a cancelled one."""
+    engine.agent_seen(sim_agent)
+    ids = {}
+    for name, objective in (("ape", "ape"), ("sse", "sse")):
+        cid = engine.create_campaign(_spec(name=name, objective=objective)).campaign.id
+        _drive(engine, sim_agent, run_execution, cid)
+        vid = engine.validate_campaign(cid, 4)[0].validation.id
+        _drive(engine, sim_agent, run_execution, vid)
+        ids[name] = cid
+    ids["running"] = engine.create_campaign(_spec(name="running")).campaign.id
+    _drive(engine, sim_agent, run_execution, ids["running"], max_jobs=1)
+    ids["empty"] = engine.create_campaign(_spec(name="empty", model="DN")).campaign.id
+    ids["cancelled"] = engine.create_campaign(_spec(name="cancelled", model="DNR")).campaign.id
+    engine.cancel_campaign(ids["cancelled"])
+    return ids
+
+
+@pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)
+def test_campaign_report_agrees_with_tuner_analysis(engine: Engine,
+                                                    filled: dict[str, int]) -> None:
+    data = report.campaign_report(engine, filled["ape"])
+    json.dumps(data, allow_nan=False)
+    trials = [t for t in engine.list_trials(filled["ape"]) if t.state == "completed"]
+    means = {f: np.array([t.metrics[f] for t in trials]) for f in ("sse", "ape", "sol", "aol")}
+    assert data["tau"] == pytest.approx(analysis.taus(means))
+    assert data["display"]["tau.ape"] == report.fmt_tau(analysis.taus(means)["ape"])
+    figs = data["figures"]
+    assert len(figs["convergence"]["data"]) == 2 and len(figs["convergence"]["data"][0]["y"]) == 6
+    assert [len(t["y"]) for t in figs["partition"]["data"]] == [20] * 4
+    assert len(figs["bootstrap"]["data"]) == 6 and figs["bootstrap"]["data"][3]["x"] == [1, 2, 3]
+    assert len(figs["validation"]["data"][0]["y"]) == 4
+    best = engine.get_campaign(filled["ape"]).best
+    assert data["display"]["best.value"] == report.fmt(best.value)  # type: ignore[union-attr]
+    assert [r["name"] for r in data["params"]] == [f"theta_{i}" for i in range(1, 7)]
+    assert data["flags"]["live"] is False and data["flags"]["has_gt"] is True
+
+    running = report.campaign_report(engine, filled["running"])
+    assert running["flags"]["live"] and running["flags"]["has_trials"]
+    empty = report.campaign_report(engine, filled["empty"])
+    assert empty["flags"]["no_trials"] and not empty["flags"]["has_gt"]
+    assert empty["display"]["best.value"] == "—"
+    cancelled = report.campaign_report(engine, filled["cancelled"])
+    assert cancelled["flags"]["cancelled"] and not cancelled["flags"]["live"]
+
+    cmp = report.compare_report(engine, filled["ape"], filled["sse"])
+    va, vb = engine.get_validation(filled["ape"]), engine.get_validation(filled["sse"])
+    ref = report.verdict(va.sse, vb.sse, label_a="A", label_b="B")  # type: ignore[union-attr]
+    assert cmp["verdict"]["outcome"] == ref.outcome
+    assert cmp["verdict"]["diff"] == pytest.approx(ref.diff)
+    assert [r["name"] for r in cmp["params"]] == [f"theta_{i}" for i in range(1, 7)]
+    assert len(cmp["figures"]["validation"]["data"]) == 2
+
+
+@pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)
+def test_pages_of_every_state_render_and_unknown_ids_are_404(
+    engine: Engine, filled: dict[str, int]
+) -> None:
+    app = create_app(engine=engine, start_engine=False)
+    with TestClient(app, raise_server_exceptions=False) as c:
+        r = c.get("/")
+        assert r.status_code == 200 and "text/html" in r.headers["content-type"]
+        assert f'/compare?a={filled["ape"]}&amp;b={filled["sse"]}' in r.text
+        for name, cid in filled.items():
+            r = c.get(f"/campaigns/{cid}")
+            assert r.status_code == 200, (name, r.text[:500])
+            assert "approximate posterior error" in r.text
+        r = c.get(f"/compare?a={filled['ape']}&b={filled['sse']}")
+        assert r.status_code == 200 and "Verdict" in r.text
+        assert c.get(f"/compare?a={filled['ape']}&b={filled['empty']}").status_code == 200
+        assert c.get("/compare").status_code == 200
+        vid = engine.get_validation(filled["ape"]).validation.id  # type: ignore[union-attr]
+        r = c.get(f"/campaigns/{vid}", follow_redirects=False)
+        assert r.status_code == 303 and r.headers["location"].startswith(
+            f"/campaigns/{filled['ape']}")
+        for url in ("/campaigns/9999", "/campaigns/abc", "/campaigns/0", "/nope",
+                    f"/compare?a={filled['ape']}&b=9999"):
+            r = c.get(url)
+            assert r.status_code == 404 and "<html" in r.text, url
+        assert c.get("/compare?a=x&b=1").status_code == 400
+        assert c.get("/api/nope").headers["content-type"].startswith("application/json")
+        js = c.get("/static/plotly.min.js", headers={"Accept-Encoding": "gzip"})
+        assert js.status_code == 200 and len(js.content) > 1_000_000  # decoded by the client
+        assert c.get("/static/style.css").status_code == 200
+        assert c.get("/static/report.js").status_code == 200
+
+
+# -- apetune report -------------------------------------------------------------------------
+
+
+def _assert_self_contained(html: str) -> None:
+    assert not re.search(r"<script[^>]+src=", html), "a script is loaded from elsewhere"
+    assert not re.search(r"<link[^>]+stylesheet", html), "a stylesheet is loaded from elsewhere"
+    assert "plotly.js v" in html and "window.apeReport" in html
+    data = re.search(r'<script type="application/json" id="report-data">(.*?)</script>', html,
+                     re.S)
+    assert data is not None
+    parsed = json.loads(data.group(1))
+    assert parsed["flags"]["live"] is False and all(v is None for v in parsed["urls"].values())
+
+
+@pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)
+def test_apetune_report_from_a_database(
+    engine: Engine, filled: dict[str, int], db_url: str, tmp_path: Path
+) -> None:
+    runner = CliRunner()
+    out = tmp_path / "one.html"
+    r = runner.invoke(cli_app, ["report", "--campaign", str(filled["ape"]), "--db", db_url,
+                                "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    _assert_self_contained(out.read_text())
+    out2 = tmp_path / "cmp.html"
+    r = runner.invoke(cli_app, ["report", "--campaign", str(filled["ape"]), "--compare",
+                                str(filled["sse"]), "--db", db_url, "--out", str(out2)])
+    assert r.exit_code == 0, r.output
+    html = out2.read_text()
+    _assert_self_contained(html)
+    assert "Verdict" in html and "in detail" in html
+    assert "verdict:" in r.output
+    r = runner.invoke(cli_app, ["report", "--campaign", "999", "--db", db_url, "--out",
+                                str(tmp_path / "x.html")])
+    assert r.exit_code == 1 and "999" in r.output
+    r = runner.invoke(cli_app, ["report", "--campaign", "1", "--db",
+                                f"sqlite:///{tmp_path / 'missing.db'}"])
+    assert r.exit_code == 1 and "no database" in r.output
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def http_server(engine: Engine) -> Iterator[str]:
+    """A real uvicorn server on the engine's database (worker not started)."""
+    port = _free_port()
+    config = uvicorn.Config(create_app(engine=engine, start_engine=False), host="127.0.0.1",
+                            port=port, log_level="warning")
+    server = uvicorn.Server(config)
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 20
+    while not server.started:
+        assert time.monotonic() < deadline and thread.is_alive()
+        time.sleep(0.02)
+    yield f"http://127.0.0.1:{port}"
+    server.should_exit = True
+    thread.join(10)
+
+
+@pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)
+def test_apetune_report_from_a_server(
+    filled: dict[str, int], http_server: str, tmp_path: Path
+) -> None:
+    runner = CliRunner()
+    out = tmp_path / "cmp.html"
+    r = runner.invoke(cli_app, ["report", "--campaign", str(filled["ape"]), "--compare",
+                                str(filled["sse"]), "--url", http_server, "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    _assert_self_contained(out.read_text())
+    r = runner.invoke(cli_app, ["report", "--campaign", "999", "--url", http_server])
+    assert r.exit_code == 1 and "999" in r.output
