@@ -351,9 +351,6 @@ def _layout(title: str, xtitle: str, ytitle: str, **extra: Any) -> dict[str, Any
     }
     for axis in ("xaxis", "yaxis"):
         layout[axis].update(extra.pop(axis, {}))
-        if layout[axis].get("type") == "log":
-            # Plotly labels the ticks within one decade with bare digits (2, 3, 5); say 0.02.
-            layout[axis].setdefault("tickformat", ".2~g")
     layout.update(extra)
     if layout.get("showlegend") is False:
         layout["margin"]["b"], layout["height"] = 56, 340
@@ -363,6 +360,20 @@ def _layout(title: str, xtitle: str, ytitle: str, **extra: Any) -> dict[str, Any
 def _log_ok(values: Iterable[float | None]) -> bool:
     vals = [v for v in values if v is not None]
     return bool(vals) and all(v > 0 for v in vals)
+
+
+def _axis(values: Iterable[float | None], log: bool) -> dict[str, Any]:
+    """A linear axis, or a log axis whose ticks read as numbers (0.02, not Plotly's bare 2)."""
+    vals = [v for v in values if v is not None and v > 0]
+    if not log or not vals:
+        return {"type": "linear"}
+    decades = math.log10(max(vals) / min(vals))
+    # Labelled ticks: one per decade over a wide range (grid lines in between), else at 1, 2
+    # and 5, or at every digit within less than a decade.
+    if decades > 1.5:
+        return {"type": "log", "tickformat": ".2~g", "dtick": 1,
+                "minor": {"showgrid": True, "gridcolor": "#f2f2f2"}}
+    return {"type": "log", "tickformat": ".2~g", "dtick": "D2" if decades > 0.7 else "D1"}
 
 
 def convergence_figure(c: CampaignRow, completed: Sequence[TrialRow],
@@ -395,7 +406,7 @@ def convergence_figure(c: CampaignRow, completed: Sequence[TrialRow],
     better = "higher" if obj.maximise else "lower"
     layout = _layout(
         f"Convergence: trial {name} ({better} is better)", "trials completed", f"trial mean {name}",
-        yaxis={"type": "log" if log else "linear"},
+        yaxis=_axis(values, log),
     )
     return {"data": data, "layout": layout}
 
@@ -409,11 +420,11 @@ def ape_sse_figure(an: Analyses) -> dict[str, Any]:
         "marker": {"color": COLORS["ape"], "size": 6, "opacity": 0.7},
     }]
     log = _log_ok(an.sse) and _log_ok(an.ape)
-    kind = "log" if log else "linear"
+
     layout = _layout(
         f"APE against SSE ({an.n_kept} trials, τ-b {fmt_tau(an.taus['ape'])})",
         "trial mean SSE (ground truth)", "trial mean APE",
-        xaxis={"type": kind}, yaxis={"type": kind}, showlegend=False,
+        xaxis=_axis(an.sse, log), yaxis=_axis(an.ape, log), showlegend=False,
     )
     return {"data": data, "layout": layout}
 
@@ -433,7 +444,7 @@ def partition_figure(an: Analyses) -> dict[str, Any]:
     layout = _layout(
         "r-partitions: mean SSE of the top 1 − r trials by each approach",
         "partition r (top 1 − r of the trials kept)", "mean SSE",
-        yaxis={"type": "log" if _log_ok(values) else "linear"},
+        yaxis=_axis(values, _log_ok(values)),
     )
     return {"data": data, "layout": layout}
 
@@ -481,7 +492,7 @@ def validation_figure(sides: Sequence[tuple[str, ValidationView | None, str]]) -
     spread = (max(values_all) / min(values_all)) if _log_ok(values_all) else 1.0
     layout = _layout(
         "Validation: SSE of fresh executions of the best θ", "", "SSE per execution",
-        yaxis={"type": "log" if spread > 30 else "linear"}, showlegend=False,
+        yaxis=_axis(values_all, spread > 30), showlegend=False,
     )
     return {"data": data, "layout": layout}
 

@@ -1,0 +1,324 @@
+"""The web report in a real browser: headless Chromium against a real uvicorn server.
+
+Every page loads without a console error or page error; the plots are drawn with the expected
+traces and points (read from the Plotly graph divs); the numbers shown equal the REST API's; a
+running campaign's page updates itself without a reload; the 1,000-trial page is drawn in
+under 2 s. Screenshots go to test-artifacts/browser/.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import statistics
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+from scipy import stats
+
+from service import report
+from tests.browser.conftest import VALIDATION_EXECUTIONS, Site
+from tuner import analysis
+
+pytestmark = pytest.mark.browser
+
+FIGURE_INFO = """(name) => {
+  const el = document.querySelector(`[data-figure="${name}"]`);
+  if (!el || !el.data) { return null; }
+  return {
+    drawn: !!el._fullLayout,
+    traces: el.data.map(t => ({type: t.type, name: t.name, x: (t.x || []).length,
+                               y: (t.y || []).length})),
+    points: el.querySelectorAll(".scatterlayer .trace:first-child .point").length,
+    boxes: el.querySelectorAll(".boxlayer .trace").length,
+  };
+}"""
+
+
+class Page:
+    """A browser page that records console errors and page errors."""
+
+    def __init__(self, browser: Any) -> None:
+        self.context = browser.new_context(viewport={"width": 1280, "height": 900})
+        self.page = self.context.new_page()
+        self.errors: list[str] = []
+        self.page.on("console", lambda m: self.errors.append(f"console.{m.type}: {m.text}")
+                     if m.type == "error" else None)
+        self.page.on("pageerror", lambda e: self.errors.append(f"pageerror: {e}"))
+
+    def open(self, url: str, *, ready: bool = True) -> Any:
+        response = self.page.goto(url)
+        if ready:
+            self.page.wait_for_function("window.apeReport && window.apeReport.ready",
+                                        timeout=20_000)
+        return response
+
+    def figure(self, name: str) -> dict[str, Any] | None:
+        return self.page.evaluate(FIGURE_INFO, name)
+
+    def text(self, testid: str) -> str:
+        return self.page.locator(f'[data-testid="{testid}"]').first.inner_text().strip()
+
+    def shot(self, path: Path) -> None:
+        self.page.screenshot(path=str(path), full_page=True)
+
+    def close(self) -> None:
+        self.context.close()
+
+
+@pytest.fixture
+def page(browser: Any) -> Iterator[Page]:
+    p = Page(browser)
+    yield p
+    p.close()
+
+
+def api(site: Site, path: str, **params: Any) -> Any:
+    r = httpx.get(site.url + path, params=params or None, timeout=30)
+    r.raise_for_status()
+    return r.json()
+
+
+def number(text: str) -> float:
+    """The first number in a page text ("12 / 24" -> 12)."""
+    m = re.search(r"[-+−]?\d+(?:\.\d+)?(?:e[-+]?\d+)?", text)
+    assert m, text
+    return float(m.group(0).replace("−", "-"))
+
+
+def rest_taus(site: Site, cid: int) -> dict[str, float]:
+    """τ-b recomputed from the REST trial list, as the paper defines it."""
+    trials = [t for t in api(site, f"/api/campaigns/{cid}/trials")
+              if t["state"] == "completed" and not t["dropped"]]
+    means = {f: np.array([t["metrics"][f] for t in trials]) for f in ("sse", "ape", "sol", "aol")}
+    return analysis.taus(means)
+
+
+def test_index_lists_campaigns_with_their_best_values(site: Site, page: Page,
+                                                      shots: Path) -> None:
+    r = page.open(site.url + "/")
+    assert r.status == 200
+    page.shot(shots / "index.png")
+    for c in api(site, "/api/campaigns"):
+        best = api(site, f"/api/campaigns/{c['id']}")["best"]
+        shown = page.text(f"best-{c['id']}")
+        if best is None:
+            assert shown == "—"
+        else:
+            assert shown.startswith(report.fmt(best["value"]))
+            assert number(shown) == pytest.approx(best["value"], rel=1e-3)
+    link = page.page.locator(f'a[href="/compare?a={site.ids["ape"]}&b={site.ids["sse"]}"]')
+    assert link.count() == 1
+    assert page.errors == []
+
+
+def test_campaign_page_plots_and_numbers_match_the_api(site: Site, page: Page,
+                                                       shots: Path) -> None:
+    cid = site.ids["ape"]
+    r = page.open(f"{site.url}/campaigns/{cid}")
+    assert r.status == 200
+    page.shot(shots / "campaign-ape.png")
+    c = api(site, f"/api/campaigns/{cid}")
+    trials = [t for t in api(site, f"/api/campaigns/{cid}/trials") if t["state"] == "completed"]
+    kept = [t for t in trials if not t["dropped"]]
+    n_exec = c["executions_per_trial"]
+
+    conv = page.figure("convergence")
+    assert conv and conv["drawn"]
+    assert [t["name"] for t in conv["traces"]] == ["APE of each trial", "best so far"]
+    assert conv["traces"][0]["y"] == len(kept) == conv["points"]
+    assert conv["traces"][1]["x"] == len(trials)
+    scatter = page.figure("ape_sse")
+    assert scatter and scatter["drawn"] and len(scatter["traces"]) == 1
+    assert scatter["traces"][0]["x"] == len(kept) == scatter["points"]
+    part = page.figure("partition")
+    assert part and [t["name"] for t in part["traces"]] == [
+        "SSE (ground truth)", "APE", "SOL", "AOL"]
+    assert all(t["x"] == t["y"] == len(report.PARTITION_RS) for t in part["traces"])
+    boot = page.figure("bootstrap")
+    assert boot and len(boot["traces"]) == 6  # three ±3σ bands, three means
+    assert [t["x"] for t in boot["traces"][3:]] == [n_exec] * 3  # N = 1..executions_per_trial
+    val = page.figure("validation")
+    assert val and val["boxes"] == 1 and val["traces"][0]["y"] == VALIDATION_EXECUTIONS
+
+    assert page.text("best-value") == report.fmt(c["best"]["value"])
+    assert number(page.text("best-value")) == pytest.approx(c["best"]["value"], rel=1e-3)
+    for name, value in c["best"]["params"].items():
+        assert number(page.text(f"param-{name}")) == pytest.approx(value, rel=1e-3, abs=1e-4)
+    taus = rest_taus(site, cid)
+    for a in ("ape", "sol", "aol"):
+        assert page.text(f"tau-{a}") == report.fmt_tau(taus[a])
+    v = api(site, f"/api/campaigns/{cid}/validation")
+    assert page.text("val-mean") == report.fmt(v["sse_mean"])
+    assert number(page.text("val-mean")) == pytest.approx(v["sse_mean"], rel=1e-3)
+    lo, hi = (number(x) for x in page.text("val-ci").split(".."))
+    assert (lo, hi) == pytest.approx(tuple(v["sse_ci95"]), rel=1e-3)
+    assert page.text("trials").startswith(f"{len(trials)} / {c['budget']}")
+    assert page.errors == []
+
+
+def test_compare_page_of_a_demo_like_run_states_its_verdict(site: Site, page: Page,
+                                                            shots: Path) -> None:
+    a, b = site.ids["ape"], site.ids["sse"]
+    r = page.open(f"{site.url}/compare?a={a}&b={b}")
+    assert r.status == 200
+    page.shot(shots / "compare.png")
+    va = api(site, f"/api/campaigns/{a}/validation")
+    vb = api(site, f"/api/campaigns/{b}/validation")
+    # The verdict recomputed here from the REST validation SSE with SciPy's Welch test.
+    x, y = np.array(va["sse"]), np.array(vb["sse"])
+    ci = stats.ttest_ind(x, y, equal_var=False).confidence_interval(0.95)
+    delta = 0.10 * y.mean()
+    expected = ("better" if ci.high < 0 else "as_good" if ci.high <= delta
+                else "worse" if ci.low > delta else "inconclusive")
+    verdict = page.page.locator('[data-testid="verdict"]')
+    assert f"v-{expected}" in (verdict.get_attribute("class") or "")
+    headline = {"better": "is better than", "as_good": "is as good as", "worse": "is worse than",
+                "inconclusive": "Inconclusive"}[expected]
+    assert headline in verdict.inner_text()
+    assert api(site, "/api/compare", a=a, b=b)["verdict"]["outcome"] == expected
+
+    assert page.text("a.val-mean") == report.fmt(va["sse_mean"])
+    assert page.text("b.val-mean") == report.fmt(vb["sse_mean"])
+    for side, cid in (("a", a), ("b", b)):
+        c = api(site, f"/api/campaigns/{cid}")
+        assert page.text(f"{side}.trials") == f"{c['progress']['trials_completed']} / {c['budget']}"
+        for name, value in c["best"]["params"].items():
+            assert number(page.text(f"{side}.param-{name}")) == pytest.approx(value, rel=1e-3,
+                                                                            abs=1e-4)
+        conv = page.figure(f"{side}.convergence")
+        assert conv and conv["drawn"] and len(conv["traces"]) == 2
+    val = page.figure("validation")
+    assert val and val["boxes"] == 2
+    assert [t["y"] for t in val["traces"]] == [VALIDATION_EXECUTIONS] * 2
+    assert page.errors == []
+
+
+def test_running_campaign_page_updates_without_a_reload(site: Site, page: Page,
+                                                        shots: Path) -> None:
+    cid = site.engine.create_campaign(report_spec("live")).campaign.id
+    site.drive(cid, max_jobs=1)
+    page.open(f"{site.url}/campaigns/{cid}")
+    page.page.evaluate("window.__sameDocument = true")
+    before = page.text("trials")
+    assert before.startswith("1 / ")
+    assert page.figure("convergence")["traces"][0]["y"] == 1  # type: ignore[index]
+    site.drive(cid, max_jobs=1)  # one more trial completes on the server
+    page.page.wait_for_function(
+        """() => document.querySelector('[data-testid="trials"]').innerText.startsWith("2 / ")""",
+        timeout=10_000,
+    )
+    assert page.page.evaluate("window.__sameDocument") is True  # updated, not reloaded
+    assert page.page.evaluate("window.apeReport.polls") >= 1
+    assert page.figure("convergence")["traces"][0]["y"] == 2  # type: ignore[index]
+    page.shot(shots / "campaign-running.png")
+    assert page.errors == []
+
+
+def report_spec(name: str) -> Any:
+    from service.engine import CampaignSpec
+
+    # DN: the only active campaign of that model (the "cancelled" one is over).
+    return CampaignSpec(name=name, system="sim", model="DN", objective="ape",
+                        strategy="random", budget=4, executions_per_trial=2, parallel_trials=1)
+
+
+@pytest.mark.parametrize("which", ["running", "empty", "cancelled"])
+def test_running_empty_and_cancelled_pages_render(site: Site, page: Page, shots: Path,
+                                                  which: str) -> None:
+    r = page.open(f"{site.url}/campaigns/{site.ids[which]}")
+    assert r.status == 200
+    page.shot(shots / f"campaign-{which}.png")
+    status = api(site, f"/api/campaigns/{site.ids[which]}")["status"]
+    assert page.page.locator(".badge").first.inner_text() == status
+    if which == "empty":
+        assert page.page.get_by_text("No trial has completed yet").is_visible()
+    if which == "cancelled":
+        assert page.page.get_by_text("This campaign was cancelled").is_visible()
+    assert page.errors == []
+
+
+def test_unknown_ids_give_a_404_page(site: Site, page: Page, shots: Path) -> None:
+    for url in ("/campaigns/424242", "/campaigns/x", f"/compare?a={site.ids['ape']}&b=424242"):
+        r = page.open(site.url + url, ready=False)
+        assert r.status == 404, url
+        assert "Not found" in page.page.locator("h1").inner_text()
+    page.shot(shots / "not-found.png")
+
+
+def test_thousand_trial_page_loads_in_under_two_seconds(site: Site, browser: Any,
+                                                        shots: Path, artifact_dir: Path) -> None:
+    """From navigation start until every plot is drawn (performance.now() when the last
+    Plotly.react resolves), in a fresh browser context each time (empty caches).
+
+    The first request after a campaign changes also computes its analyses on the server
+    (bootstrap of 1,000 trials x 5: 100 resamples x N = 1..5); that one is timed separately,
+    then three page loads are, and their median must be under 2 s.
+    """
+    cid = site.ids["big"]
+    url = f"{site.url}/campaigns/{cid}"
+    t0 = time.perf_counter()
+    assert httpx.get(url, timeout=60).status_code == 200
+    first_html_ms = 1000 * (time.perf_counter() - t0)
+    loads = []
+    for k in range(3):
+        p = Page(browser)
+        try:
+            r = p.open(url)
+            assert r.status == 200
+            timing = p.page.evaluate("""() => {
+              const n = performance.getEntriesByType("navigation")[0];
+              return {ready: window.apeReport.readyAt, response: n.responseEnd,
+                      scripts: window.apeReport.startAt};
+            }""")
+            loads.append(timing)
+            conv = p.figure("convergence")
+            assert conv and conv["traces"][0]["y"] == 1000 == conv["points"]
+            scatter = p.figure("ape_sse")
+            assert scatter and scatter["points"] == 1000
+            if k == 0:
+                p.shot(shots / "campaign-1000-trials.png")
+            assert p.errors == []
+        finally:
+            p.close()
+    ready = [t["ready"] for t in loads]
+    figure = {
+        "page": f"/campaigns/{cid} (1,000 trials x 5 executions)",
+        "first_request_html_ms (server computes the analyses)": round(first_html_ms),
+        "ready_ms": [round(x) for x in ready],
+        "html_received_ms": [round(t["response"]) for t in loads],
+        "plotly_evaluated_ms": [round(t["scripts"]) for t in loads],
+        "median_ready_ms": round(statistics.median(ready)),
+    }
+    (artifact_dir / "browser" / "thousand-trials-timing.json").write_text(
+        json.dumps(figure, indent=2) + "\n")
+    print(f"\n1,000-trial page: first request (analyses computed) {first_html_ms:.0f} ms of "
+          f"HTML; loads ready (plots drawn) after {figure['ready_ms']} ms, HTML received after "
+          f"{figure['html_received_ms']} ms, plotly.js evaluated after "
+          f"{figure['plotly_evaluated_ms']} ms")
+    assert statistics.median(ready) < 2000, figure
+
+
+def test_self_contained_report_renders_offline(site: Site, page: Page, shots: Path,
+                                               tmp_path: Path) -> None:
+    """The file of `apetune report` draws its plots from a file:// URL, nothing fetched."""
+    data = api(site, "/api/compare", a=site.ids["ape"], b=site.ids["sse"])
+    html = report.render("compare.html", data, standalone=True)
+    assert not re.search(r"<script[^>]+src=", html)
+    path = tmp_path / "report.html"
+    path.write_text(html)
+    requests: list[str] = []
+    page.page.on("request", lambda rq: requests.append(rq.url))
+    page.open(path.as_uri())
+    assert [u for u in requests if not u.startswith(("file:", "data:"))] == []
+    for name in ("validation", "a.convergence", "b.convergence", "a.partition", "b.bootstrap"):
+        fig = page.figure(name)
+        assert fig and fig["drawn"], name
+    assert page.page.evaluate("window.apeReport.polls") == 0
+    page.shot(shots / "report-file.png")
+    assert page.errors == []
