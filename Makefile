@@ -4,7 +4,6 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.stamp-install
 PYTHON ?= python3
-DEMO_OUT ?= out/demo
 
 .PHONY: demo test lint bench sysdeps sysdeps-browser clean
 
@@ -25,7 +24,7 @@ sysdeps-browser:
 	@bash .ci/sysdeps.sh chromium
 
 demo: sysdeps $(STAMP)
-	$(VENV)/bin/apetune study --system sim --model DNRC --out $(DEMO_OUT)
+	$(VENV)/bin/apetune demo
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
