@@ -68,8 +68,23 @@ def register(app: typer.Typer) -> None:
     """Add the ``server``, ``agent``, ``report`` and ``demo`` commands to ``app``."""
     app.command("server")(server)
     app.command("agent")(agent)
-    app.command("report")(report)
-    app.command("demo")(demo)
+    app.command("report", help=_REPORT_HELP)(report)
+    app.command("demo", help=_DEMO_HELP)(demo)
+
+
+# Help texts as single paragraphs (typer keeps a docstring's line breaks).
+_REPORT_HELP = (
+    "Write a campaign's report, or with --compare the comparison (followed by both campaigns' "
+    "analyses), as ONE self-contained HTML file: plotly.js, styles and data inline, so it "
+    "opens in any browser, offline."
+)
+_DEMO_HELP = (
+    "Tune sim/DNR+C by APE and by SSE at once on an embedded server with two simulated agents "
+    "(with ground truth), validate both best θ with fresh executions, and say whether the "
+    "APE-tuned parameters are as good as the SSE-tuned ones; writes demo-report.html. With a "
+    "desktop browser the comparison page opens and the demo serves until Ctrl-C; without one "
+    "(or with --no-browser) it exits when done."
+)
 
 
 def server(
@@ -262,8 +277,11 @@ def report(
         float, typer.Option(help="verdict margin: 'as good' allows this much higher mean SSE")
     ] = 0.10,
 ) -> None:
-    """Write the campaign page (or, with --compare, the comparison) as ONE self-contained HTML
-    file: plotly.js, styles and data inline, for sharing; it needs no server."""
+    """Write a campaign's report, or a comparison, as one self-contained HTML file.
+
+    The campaign page (or with --compare the comparison page, followed by both campaigns'
+    analyses), with plotly.js, styles and data inline: it opens in any browser, offline.
+    """
     from service import report as rep
 
     if db and url:
@@ -363,8 +381,13 @@ def demo(
     ] = None,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="server logs")] = False,
 ) -> None:
-    """Tune sim/DNR+C by APE and by SSE at once on two simulated agents, validate both best
-    θ with ground truth, and show whether APE's are as good (page + demo-report.html)."""
+    """Tune sim/DNR+C by APE and by SSE at once, validate both, and compare them.
+
+    An embedded server and two simulated agents (with ground truth); both best θ are run
+    again with ground truth and the verdict says whether the APE-tuned parameters are as good
+    as the SSE-tuned ones. Writes demo-report.html. With a desktop browser the comparison page
+    opens and the demo serves until Ctrl-C; without one (or --no-browser) it exits at the end.
+    """
     from service.demo import DemoError, DemoOptions, run_demo
     from service.server import ServerError, parse_http
 

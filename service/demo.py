@@ -333,7 +333,9 @@ def _run(
                   f"{data['display']['b.progress.trials']}; validation {options.validate} "
                   f"executions each; {elapsed:.0f} s.")
     console.print(f"report written to [bold]{out}[/] (self-contained HTML)")
-    console.print(f"comparison page: {compare_url}")
+    console.print(f"comparison page: {compare_url}"
+                  + ("" if _keep_serving(options, {"browser_opened": opened}) else
+                     " (served until the demo exits; the report file keeps it)"))
     data["browser_opened"] = opened
     data["compare_url"] = compare_url
     data["seconds"] = elapsed

@@ -8,19 +8,22 @@
                             the internet
 
 Handlers only parse the URL, call ``service.report`` and render; an unknown id is a 404 page,
-never a 500. A page's data is also served as JSON by ``/api/campaigns/{id}/report`` and
-``/api/compare`` (``service.api``), which is what the pages poll.
+never a 500. The campaign and comparison pages are streamed: the head goes out at once, so the
+browser loads plotly.js while the report is assembled (``service.report.render_stream``); ids
+are checked before that, so that a 404 is still a 404. A page's data is also served as JSON by
+``/api/campaigns/{id}/report`` and ``/api/compare`` (``service.api``): the pages poll those.
 """
 
 from __future__ import annotations
 
 import gzip
 import threading
+from collections.abc import Iterator
 from typing import Annotated, Any
 
 from fastapi import FastAPI, Query, Request
 from fastapi.exception_handlers import http_exception_handler
-from fastapi.responses import HTMLResponse, RedirectResponse, Response
+from fastapi.responses import HTMLResponse, RedirectResponse, Response, StreamingResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
@@ -56,6 +59,13 @@ def _plotly_gz() -> bytes:
         return _PLOTLY_GZ
 
 
+def _html_stream(parts: Iterator[str]) -> StreamingResponse:
+    # A sync iterator: Starlette runs it in the thread pool, so the database work of the
+    # second part never blocks the event loop.
+    return StreamingResponse(parts, media_type="text/html; charset=utf-8",
+                             headers={"Cache-Control": "no-store"})
+
+
 def install_pages(app: FastAPI, engine: Engine) -> None:
     """Add the pages, the static files and an HTML 404 for non-API paths to ``app``."""
 
@@ -69,13 +79,15 @@ def install_pages(app: FastAPI, engine: Engine) -> None:
         if cid is None:
             return not_found(f"There is no campaign {campaign_id!r}: ids are positive integers.")
         try:
-            data = report.campaign_report(engine, cid)
-        except report.NotACampaign as exc:
-            # A validation has no page of its own; it is a section of its campaign's.
-            return RedirectResponse(f"/campaigns/{exc.parent_id}#validation", status_code=303)
+            c = engine.store.get_campaign(cid)
         except NotFound:
             return not_found(f"There is no campaign {cid}.")
-        return HTMLResponse(report.render("campaign.html", data))
+        if c.is_validation:
+            # A validation has no page of its own; it is a section of its campaign's.
+            return RedirectResponse(f"/campaigns/{c.parent_id}#validation", status_code=303)
+        title = f"Campaign {c.id}: {c.name} · APE Tuner"
+        return _html_stream(report.render_stream(
+            "campaign.html", title, lambda: report.campaign_report(engine, cid)))
 
     @app.get("/compare", response_class=HTMLResponse, include_in_schema=False)
     def compare_page(
@@ -85,16 +97,22 @@ def install_pages(app: FastAPI, engine: Engine) -> None:
     ) -> Response:
         if a is None and b is None:
             return HTMLResponse(report.render("index.html", report.index_report(engine)))
-        ids = [_parse_id(a), _parse_id(b)]
-        if None in ids:
+        ia, ib = _parse_id(a), _parse_id(b)
+        if ia is None or ib is None:
             return not_found("Compare needs two campaign ids: /compare?a=1&b=2.", 400)
-        try:
-            data = report.compare_report(engine, ids[0], ids[1], margin=margin)  # type: ignore[arg-type]
-        except report.NotACampaign as exc:
-            return not_found(f"{exc}; compare campaign {exc.parent_id} instead.")
-        except NotFound as exc:
-            return not_found(f"Cannot compare: {exc}.")
-        return HTMLResponse(report.render("compare.html", data))
+        labels = []
+        for cid in (ia, ib):
+            try:
+                c = engine.store.get_campaign(cid)
+            except NotFound:
+                return not_found(f"Cannot compare: there is no campaign {cid}.")
+            if c.is_validation:
+                return not_found(f"Campaign {cid} is a validation of campaign {c.parent_id}; "
+                                 f"compare campaign {c.parent_id} instead.")
+            labels.append(f"{c.objective.upper()}-tuned (#{c.id})")
+        title = f"{labels[0]} vs {labels[1]} · APE Tuner"
+        return _html_stream(report.render_stream(
+            "compare.html", title, lambda: report.compare_report(engine, ia, ib, margin=margin)))
 
     @app.get("/static/plotly.min.js", include_in_schema=False)
     def plotly_js(request: Request) -> Response:

@@ -32,7 +32,7 @@ import json
 import math
 import threading
 from collections import OrderedDict
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from functools import lru_cache
@@ -373,7 +373,13 @@ def _axis(values: Iterable[float | None], log: bool) -> dict[str, Any]:
     if decades > 1.5:
         return {"type": "log", "tickformat": ".2~g", "dtick": 1,
                 "minor": {"showgrid": True, "gridcolor": "#f2f2f2"}}
-    return {"type": "log", "tickformat": ".2~g", "dtick": "D2" if decades > 0.7 else "D1"}
+    axis: dict[str, Any] = {"type": "log", "tickformat": ".2~g",
+                            "dtick": "D2" if decades > 0.7 else "D1"}
+    if decades < 0.4:
+        # Plotly pads one value (or a narrow spread) by a decade each side; keep it readable.
+        lo, hi = math.log10(min(vals)), math.log10(max(vals))
+        axis["range"] = [lo - 0.3, hi + 0.3]
+    return axis
 
 
 def convergence_figure(c: CampaignRow, completed: Sequence[TrialRow],
@@ -406,7 +412,7 @@ def convergence_figure(c: CampaignRow, completed: Sequence[TrialRow],
     better = "higher" if obj.maximise else "lower"
     layout = _layout(
         f"Convergence: trial {name} ({better} is better)", "trials completed", f"trial mean {name}",
-        yaxis=_axis(values, log),
+        xaxis={"dtick": 1} if len(xs) <= 12 else {}, yaxis=_axis(values, log),
     )
     return {"data": data, "layout": layout}
 
@@ -587,7 +593,7 @@ def campaign_report(
     for row in rows:
         display[f"param.{row['name']}"] = fmt(row["value"])
     display.update({
-        "gt.n": str(0 if an is None else an.n_kept),
+        "gt.n": str(len(_kept(completed)) if an is None else an.n_kept),
         "tau.ape": fmt_tau(None if an is None else an.taus["ape"]),
         "tau.sol": fmt_tau(None if an is None else an.taus["sol"]),
         "tau.aol": fmt_tau(None if an is None else an.taus["aol"]),
@@ -604,12 +610,15 @@ def campaign_report(
     if validation is not None:
         figures["validation"] = validation_figure([(_label(c), validation, COLORS["ape"])])
 
+    has_sse = any(_finite(t.metrics.get("sse")) is not None for t in completed)
     active = c.status in ACTIVE_STATUSES
     val_active = validation is not None and validation.status in ACTIVE_STATUSES
     flags = {
         "active": active, "live": active or val_active, "has_trials": bool(completed),
         "no_trials": not completed, "has_best": best is not None,
-        "has_gt": an is not None, "no_gt": an is None and bool(completed),
+        "has_gt": an is not None,
+        "no_gt": an is None and bool(completed) and not has_sse,
+        "few_gt": an is None and has_sse,
         "has_bootstrap": an is not None and bool(an.bootstrap),
         "has_validation": validation is not None, "no_validation": validation is None,
         "validation_active": val_active,
@@ -785,7 +794,8 @@ def index_report(engine: Engine) -> dict[str, Any]:
         })
     pairs = suggested_pairs(views)
     return json_safe({"kind": "index", "campaigns": rows, "pairs": pairs,
-                      "flags": {"live": any(v.campaign.status in ACTIVE_STATUSES for v in views)},
+                      # The list is not polled (reload it): no "live" badge.
+                      "flags": {"live": False},
                       "display": {}, "figures": {}, "urls": {"api": None},
                       "generated_at": datetime.now(UTC)})
 
@@ -851,6 +861,38 @@ def data_json(data: Mapping[str, Any]) -> str:
     return text.replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026")
 
 
+#: template -> (page name, whether it draws figures, whether it runs the page script)
+_PAGES: dict[str, tuple[str, bool, bool]] = {
+    "campaign.html": ("campaign", True, True),
+    "compare.html": ("compare", True, True),
+    "index.html": ("index", False, True),
+    "error.html": ("error", False, False),
+}
+
+
+def page_title(template: str, data: Mapping[str, Any], status: str | None = None) -> str:
+    """The ``<title>`` of a page."""
+    if template == "campaign.html":
+        c = data["campaign"]
+        return f"Campaign {c['id']}: {c['name']} · APE Tuner"
+    if template == "compare.html":
+        return f"{data['display']['label.a']} vs {data['display']['label.b']} · APE Tuner"
+    if template == "index.html":
+        return "Campaigns · APE Tuner"
+    return f"{status or 'Not found'} · APE Tuner"
+
+
+def _context(template: str, *, standalone: bool, title: str, **extra: Any) -> dict[str, Any]:
+    page, plotly, scripts = _PAGES[template]
+    if standalone:
+        css, plotly_js, page_js = _inline_assets()
+    else:
+        css = plotly_js = page_js = None
+    return dict(standalone=standalone, inline_css=css, inline_plotly=plotly_js,
+                inline_js=page_js, title=title, page=page, plotly=plotly, scripts=scripts,
+                **extra)
+
+
 def render(template: str, data: Mapping[str, Any], *, standalone: bool = False,
            status: str | None = None, **extra: Any) -> str:
     """HTML of ``template`` for report ``data``.
@@ -860,13 +902,20 @@ def render(template: str, data: Mapping[str, Any], *, standalone: bool = False,
     """
     if standalone:
         data = _standalone(data)
-        css, plotly_js, page_js = _inline_assets()
-    else:
-        css = plotly_js = page_js = None
-    return _environment().get_template(template).render(
-        d=data, data_json=data_json(data), standalone=standalone, inline_css=css,
-        inline_plotly=plotly_js, inline_js=page_js, status=status, **extra,
-    )
+    title = page_title(template, data, status)
+    ctx = _context(template, standalone=standalone, title=title, status=status, **extra)
+    return _environment().get_template(template).render(d=data, data_json=data_json(data), **ctx)
+
+
+def render_stream(template: str, title: str,
+                  data: Callable[[], Mapping[str, Any]]) -> Iterator[str]:
+    """The served page in two parts: the head at once (it starts plotly.js loading, see
+    _head.html), then the rest once ``data()`` has assembled the report."""
+    env = _environment()
+    ctx = _context(template, standalone=False, title=title)
+    yield env.get_template("_head.html").render(**ctx)
+    d = data()
+    yield env.get_template(template).render(d=d, data_json=data_json(d), head_sent=True, **ctx)
 
 
 def _standalone(data: Mapping[str, Any]) -> dict[str, Any]:

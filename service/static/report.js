@@ -45,16 +45,29 @@
     each("[data-show-if]", function (el) {
       el.hidden = !flags[el.getAttribute("data-show-if")];
     });
-    var draws = [];
-    if (typeof Plotly !== "undefined") {
+    if (!document.querySelector("[data-figure]")) { return Promise.resolve([]); }
+    return plotlyReady().then(function (ok) {
+      var draws = [];
+      if (!ok) { return draws; }
       each("[data-figure]", function (el) {
         var fig = figures[el.getAttribute("data-figure")];
         // A hidden div has no size; it is drawn when its section shows.
         if (!fig || el.closest("[hidden]")) { return; }
         draws.push(Plotly.react(el, fig.data, fig.layout, CONFIG));
       });
-    }
-    return Promise.all(draws);
+      return Promise.all(draws);
+    });
+  }
+
+  // plotly.js loads asynchronously from the head (or is inlined above, in a report file).
+  function plotlyReady() {
+    if (typeof Plotly !== "undefined") { return Promise.resolve(true); }
+    var tag = document.getElementById("plotly-js");
+    if (!tag) { return Promise.resolve(false); }
+    return new Promise(function (resolve) {
+      tag.addEventListener("load", function () { resolve(typeof Plotly !== "undefined"); });
+      tag.addEventListener("error", function () { resolve(false); });
+    });
   }
 
   function schedule() {

@@ -1,0 +1,49 @@
+"""``apetune demo --no-browser`` end to end: real agent subprocesses, the embedded server, two
+campaigns at once, two validations, the report file; it must finish by itself (no display)."""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.slow
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def test_demo_finishes_writes_the_report_and_prints_the_url(tmp_path: Path) -> None:
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("DISPLAY", "WAYLAND_DISPLAY", "APETUNE_API_TOKEN")}
+    env["PYTHONPATH"] = str(REPO)
+    env["COLUMNS"] = "120"
+    out = tmp_path / "demo-report.html"
+    started = time.monotonic()
+    proc = subprocess.run(
+        [sys.executable, "-m", "service.cli", "demo", "--no-browser", "--out", str(out)],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=240,
+        stdin=subprocess.DEVNULL,
+    )
+    seconds = time.monotonic() - started
+    log = proc.stdout + proc.stderr
+    (tmp_path / "demo.log").write_text(log)
+    assert proc.returncode == 0, log[-3000:]
+    print(f"\napetune demo --no-browser: {seconds:.0f} s")
+    assert seconds < 180, f"the demo took {seconds:.0f} s"
+
+    url = re.search(r"http://127\.0\.0\.1:\d+/compare\?a=(\d+)&b=(\d+)", log)
+    assert url, log[-2000:]
+    assert re.search(r"Verdict: .*(better than|as good as|worse than|Inconclusive)", log), log
+    assert "stopped the agents and the server" in log
+
+    html = out.read_text()
+    assert "Verdict:" in html
+    assert re.search(r'class="verdict v-(better|as_good|worse|inconclusive)"', html)
+    assert not re.search(r"<script[^>]+src=", html), "the report loads a script from elsewhere"
+    assert "24 / 24" in html  # both campaigns used their whole budget
+    assert html.count('data-testid="a.val-mean"') == 1
