@@ -28,6 +28,7 @@ docs/METHOD.md.
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import threading
@@ -148,6 +149,8 @@ class Analyses:
 # Bootstraps take ~1 s of CPU whatever the size (100 resamples x N x 3 SciPy calls), and a live
 # page polls every 2 s: keep results until the campaign's completed trials change.
 _CACHE: OrderedDict[tuple[Any, ...], Analyses] = OrderedDict()
+#: whole campaign reports by everything they depend on (``campaign_report``); never modified
+_REPORTS: OrderedDict[tuple[Any, ...], dict[str, Any]] = OrderedDict()
 _CACHE_SIZE = 32
 _CACHE_LOCK = threading.Lock()
 
@@ -561,6 +564,43 @@ def campaign_report(
     c = view.campaign
     if c.kind == VALIDATION:
         raise NotACampaign(c.id, int(c.parent_id or 0))
+    validation = engine.get_validation(c.id)
+    # Everything the report depends on, in a few cheap queries: while none of it changes (a
+    # finished campaign, a page polling between two reports), the report is not rebuilt.
+    p = view.progress
+    key = (id(engine.store), c.id, c.status, c.updated_at, p.trials_completed, p.trials_queued,
+           p.trials_leased, p.trials_dropped, p.executions_recorded,
+           None if view.best is None else view.best.trial_id,
+           None if validation is None else (validation.validation.id, validation.status,
+                                            validation.executions_recorded),
+           resamples)
+    with _CACHE_LOCK:
+        hit = _REPORTS.get(key)
+        if hit is not None:
+            _REPORTS.move_to_end(key)
+    if hit is not None:
+        return _fresh(hit)
+    data = _build_campaign_report(engine, view, validation, resamples)
+    with _CACHE_LOCK:
+        _REPORTS[key] = data
+        while len(_REPORTS) > _CACHE_SIZE:
+            _REPORTS.popitem(last=False)
+    return _fresh(data)
+
+
+def _fresh(data: dict[str, Any]) -> dict[str, Any]:
+    """A cached report with this moment's timestamps (the cached one is never modified)."""
+    now = datetime.now(UTC)
+    out = dict(data)
+    out["display"] = {**data["display"], "updated": now.strftime("%H:%M:%S")}
+    out["generated_at"] = now.isoformat()
+    return out
+
+
+def _build_campaign_report(
+    engine: Engine, view: CampaignView, validation: ValidationView | None, resamples: int
+) -> dict[str, Any]:
+    c = view.campaign
     trials = engine.list_trials(c.id)
     completed = sorted(
         (t for t in trials if t.state == "completed"),
@@ -570,7 +610,6 @@ def campaign_report(
         id(engine.store), c, completed,
         lambda: engine.store.list_campaign_executions(c.id), resamples=resamples,
     )
-    validation = engine.get_validation(c.id)
     space = space_for(c.system)
     best = view.best
     rows = _params_rows(space, None if best is None else best.params)
@@ -702,9 +741,12 @@ def compare_report(
         flags.update({f"{side}.{k}": v for k, v in r["flags"].items()})
         for name, fig in r["figures"].items():
             figures[f"{side}.{name}"] = fig
-    # The convergence plots side by side get their side's colour.
+    # The convergence plots side by side get their side's colour (on copies: the campaign
+    # reports are cached and shared).
     for side in ("a", "b"):
-        figures[f"{side}.convergence"]["data"][0]["marker"]["color"] = SIDE_COLORS[side]
+        fig = copy.deepcopy(figures[f"{side}.convergence"])
+        fig["data"][0]["marker"]["color"] = SIDE_COLORS[side]
+        figures[f"{side}.convergence"] = fig
 
     same_system = ca["system"] == cb["system"]
     rows: list[dict[str, Any]] = []

@@ -9,7 +9,8 @@
  *   data-show-if="flag"        hidden unless flags[flag]
  *   data-figure="name"         Plotly figure figures[name]
  *   data-validate="url"        a button that POSTs {executions: data-executions} to url
- * window.apeReport tells tests when the figures are drawn (ready, readyAt = performance.now()).
+ * window.apeReport tells tests when the figures are drawn (ready, readyAt = performance.now();
+ * plotlyAt: when plotly.js was there to draw with).
  */
 (function () {
   "use strict";
@@ -17,8 +18,8 @@
   var CONFIG = { displaylogo: false, responsive: true };
   var node = document.getElementById("report-data");
   var state = {
-    ready: false, readyAt: null, startAt: performance.now(), polls: 0, errors: 0, data: null,
-    polling: false
+    ready: false, readyAt: null, startAt: performance.now(), plotlyAt: null, polls: 0,
+    errors: 0, data: null, polling: false
   };
   window.apeReport = state;
   if (!node) { state.ready = true; return; }
@@ -47,6 +48,7 @@
     });
     if (!document.querySelector("[data-figure]")) { return Promise.resolve([]); }
     return plotlyReady().then(function (ok) {
+      if (state.plotlyAt === null) { state.plotlyAt = performance.now(); }
       var draws = [];
       if (!ok) { return draws; }
       each("[data-figure]", function (el) {

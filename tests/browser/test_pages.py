@@ -9,6 +9,7 @@ under 2 s. Screenshots go to test-artifacts/browser/.
 from __future__ import annotations
 
 import json
+import os
 import re
 import statistics
 import time
@@ -199,24 +200,66 @@ def test_compare_page_of_a_demo_like_run_states_its_verdict(site: Site, page: Pa
     assert page.errors == []
 
 
-def test_running_campaign_page_updates_without_a_reload(site: Site, page: Page,
+def test_running_campaign_pages_update_without_a_reload(site: Site, browser: Any,
                                                         shots: Path) -> None:
+    """The campaign page and a comparison page of a running campaign both follow it."""
     cid = site.engine.create_campaign(report_spec("live")).campaign.id
     site.drive(cid, max_jobs=1)
+    campaign, compare = Page(browser), Page(browser)
+    try:
+        campaign.open(f"{site.url}/campaigns/{cid}")
+        compare.open(f"{site.url}/compare?a={cid}&b={site.ids['sse']}")
+        for p in (campaign, compare):
+            p.page.evaluate("window.__sameDocument = true")
+        assert campaign.text("trials").startswith("1 / ")
+        assert compare.text("a.trials") == "1 / 4"
+        assert campaign.figure("convergence")["traces"][0]["y"] == 1  # type: ignore[index]
+        site.drive(cid, max_jobs=1)  # one more trial completes on the server
+        campaign.page.wait_for_function(
+            """() => document.querySelector('[data-testid="trials"]').innerText
+                     .startsWith("2 / ")""", timeout=10_000)
+        compare.page.wait_for_function(
+            """() => document.querySelector('[data-testid="a.trials"]').innerText
+                     === "2 / 4" """, timeout=10_000)
+        for p in (campaign, compare):
+            assert p.page.evaluate("window.__sameDocument") is True  # updated, not reloaded
+            assert p.page.evaluate("window.apeReport.polls") >= 1
+        assert campaign.figure("convergence")["traces"][0]["y"] == 2  # type: ignore[index]
+        assert compare.figure("a.convergence")["traces"][0]["y"] == 2  # type: ignore[index]
+        campaign.shot(shots / "campaign-live.png")
+        assert campaign.errors == [] and compare.errors == []
+    finally:
+        campaign.close()
+        compare.close()
+        site.engine.cancel_campaign(cid)  # DN is free again for the next test
+
+
+def test_validate_button_starts_a_validation(site: Site, page: Page, shots: Path) -> None:
+    """On a finished campaign without validation, the button POSTs and the page follows."""
+    cid = site.engine.create_campaign(report_spec("to validate")).campaign.id
+    site.drive(cid, max_jobs=1)
+    site.engine.cancel_campaign(cid)
     page.open(f"{site.url}/campaigns/{cid}")
-    page.page.evaluate("window.__sameDocument = true")
-    before = page.text("trials")
-    assert before.startswith("1 / ")
-    assert page.figure("convergence")["traces"][0]["y"] == 1  # type: ignore[index]
-    site.drive(cid, max_jobs=1)  # one more trial completes on the server
+    button = page.page.locator("[data-validate]")
+    assert button.is_visible()
+    button.click()
+    page.page.get_by_text("validation started").wait_for(timeout=10_000)
+    v = api(site, f"/api/campaigns/{cid}/validation")
+    assert v["status"] == "running" and v["executions"] == 30
+    # The page polls again (a validation is running) and shows it.
     page.page.wait_for_function(
-        """() => document.querySelector('[data-testid="trials"]').innerText.startsWith("2 / ")""",
-        timeout=10_000,
-    )
-    assert page.page.evaluate("window.__sameDocument") is True  # updated, not reloaded
-    assert page.page.evaluate("window.apeReport.polls") >= 1
-    assert page.figure("convergence")["traces"][0]["y"] == 2  # type: ignore[index]
-    page.shot(shots / "campaign-running.png")
+        """() => document.querySelector('[data-testid="val-mean"]').offsetParent !== null""",
+        timeout=10_000)
+    assert page.page.locator('[data-bind="val.progress"]').first.inner_text() == "0 / 30"
+    site.drive(v["validation_id"])  # the validation runs on the server
+    page.page.wait_for_function(
+        """() => document.querySelector('[data-bind="val.progress"]').innerText === "30 / 30" """,
+        timeout=15_000)
+    done = api(site, f"/api/campaigns/{cid}/validation")
+    assert page.text("val-mean") == report.fmt(done["sse_mean"])
+    val = page.figure("validation")
+    assert val and val["traces"][0]["y"] == 30
+    page.shot(shots / "campaign-validated-from-the-page.png")
     assert page.errors == []
 
 
@@ -274,7 +317,7 @@ def test_thousand_trial_page_loads_in_under_two_seconds(site: Site, browser: Any
             timing = p.page.evaluate("""() => {
               const n = performance.getEntriesByType("navigation")[0];
               return {ready: window.apeReport.readyAt, response: n.responseEnd,
-                      scripts: window.apeReport.startAt};
+                      plotly: window.apeReport.plotlyAt};
             }""")
             loads.append(timing)
             conv = p.figure("convergence")
@@ -286,21 +329,37 @@ def test_thousand_trial_page_loads_in_under_two_seconds(site: Site, browser: Any
             assert p.errors == []
         finally:
             p.close()
+    # For scale: how long plotly.js alone takes to load and start here, on an empty page.
+    baseline = []
+    for _ in range(3):
+        p = Page(browser)
+        try:
+            p.page.route(f"{site.url}/__empty", lambda route: route.fulfill(
+                content_type="text/html",
+                body='<html><body><script src="/static/plotly.min.js"></script>'
+                     "<script>window.__at = performance.now()</script></body></html>"))
+            p.page.goto(f"{site.url}/__empty")
+            baseline.append(p.page.evaluate("window.__at"))
+        finally:
+            p.close()
     ready = [t["ready"] for t in loads]
     figure = {
         "page": f"/campaigns/{cid} (1,000 trials x 5 executions)",
         "first_request_html_ms (server computes the analyses)": round(first_html_ms),
         "ready_ms": [round(x) for x in ready],
         "html_received_ms": [round(t["response"]) for t in loads],
-        "plotly_evaluated_ms": [round(t["scripts"]) for t in loads],
+        "plotly_ready_ms": [round(t["plotly"]) for t in loads],
         "median_ready_ms": round(statistics.median(ready)),
+        "empty_page_with_plotly_ms": [round(x) for x in baseline],
+        "load_average_1min": round(os.getloadavg()[0], 2),
     }
     (artifact_dir / "browser" / "thousand-trials-timing.json").write_text(
         json.dumps(figure, indent=2) + "\n")
     print(f"\n1,000-trial page: first request (analyses computed) {first_html_ms:.0f} ms of "
           f"HTML; loads ready (plots drawn) after {figure['ready_ms']} ms, HTML received after "
-          f"{figure['html_received_ms']} ms, plotly.js evaluated after "
-          f"{figure['plotly_evaluated_ms']} ms")
+          f"{figure['html_received_ms']} ms, plotly.js ready after "
+          f"{figure['plotly_ready_ms']} ms; an empty page with plotly.js alone: "
+          f"{figure['empty_page_with_plotly_ms']} ms (load average {os.getloadavg()[0]:.1f})")
     assert statistics.median(ready) < 2000, figure
 
 
