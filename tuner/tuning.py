@@ -7,7 +7,7 @@ chosen θ with ground truth, so that a campaign tuned without it can be checked 
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,25 +57,101 @@ def run_campaign(
     progress: CampaignProgress | None = None,
     **strategy_options: object,
 ) -> Campaign:
-    """Run ``budget`` trials of ``executions`` executions each; ``batch`` θ per ask."""
+    """Run ``budget`` trials of ``executions`` executions each; ``batch`` θ per ask.
+
+    A batch is run in one ``system.run`` call (vectorised for the simulator); a batch asked
+    before earlier results are told is what a service with ``batch`` robots would see.
+    """
     obj = objectives.parse_objective(objective)
     objectives.require_ground_truth(obj, system.has_ground_truth)
-    if executions < 1:
-        raise ValueError(f"executions must be an integer >= 1, got {executions!r}")
+    _check_executions(executions)
+    _check_batch(batch)
     campaign = Campaign(
         obj.value, strategy, seed, budget, system.space.dim,
         strategy_options=dict(strategy_options),
     )
     rng = np.random.default_rng(np.random.SeedSequence([seed, 1]))
-    while not campaign.done:
-        thetas = campaign.ask(batch)
-        metrics = system.run(np.array(thetas), executions, rng)
-        for k, theta in enumerate(thetas):
-            campaign.tell(trial_record(theta, metrics.trial(k)))
+
+    def report(_done: int, _total: int) -> None:
         if progress is not None:
             best = campaign.best()
             progress(len(campaign.records), budget, None if best is None else best.raw(obj))
+
+    run_campaigns(system, [campaign], executions, rng, batch=batch, progress=report)
     return campaign
+
+
+def run_campaigns(
+    system: System,
+    campaigns: Sequence[Campaign],
+    executions: int,
+    rng: np.random.Generator,
+    batch: int | Sequence[int] = 1,
+    progress: Callable[[int, int], None] | None = None,
+) -> None:
+    """Advance several campaigns on one system in lockstep until every one is done.
+
+    Each round, every unfinished campaign asks up to its ``batch`` θ (one int for all, or one
+    per campaign), and all of them run in a *single* ``system.run`` call before any is told.
+    For a vectorised system (the simulator) that is far cheaper than one call per trial; each
+    trial still gets its own fresh executions, so a campaign sees exactly what it would see
+    alone, only with other random draws. Campaigns are modified in place.
+    ``progress(trials_done, trials_total)`` is called after each round.
+    """
+    _check_executions(executions)
+    batches = [batch] * len(campaigns) if isinstance(batch, int) else list(batch)
+    if len(batches) != len(campaigns):
+        raise ValueError(f"got {len(batches)} batch sizes for {len(campaigns)} campaigns")
+    for b in batches:
+        _check_batch(b)
+    for c in campaigns:
+        objectives.require_ground_truth(c.objective, system.has_ground_truth)
+        if c.dim != system.space.dim:
+            raise ValueError(f"campaign has dim {c.dim}, system {system.label} has "
+                             f"{system.space.dim}")
+    total = sum(c.budget for c in campaigns)
+    while True:
+        asked = [(c, c.ask(b)) for c, b in zip(campaigns, batches, strict=True) if not c.done]
+        asked = [(c, thetas) for c, thetas in asked if thetas]
+        if not asked:
+            break
+        flat = np.array([theta for _, thetas in asked for theta in thetas])
+        metrics = system.run(flat, executions, rng)
+        k = 0
+        for c, thetas in asked:
+            for theta in thetas:
+                c.tell(trial_record(theta, metrics.trial(k)))
+                k += 1
+        if progress is not None:
+            progress(sum(len(c.records) for c in campaigns), total)
+
+
+def best_so_far(campaign: Campaign) -> list[int | None]:
+    """Entry k: index of the best record among the first k + 1, by the campaign's objective.
+
+    ``None`` while every record so far is dropped or invalid. Model values of good records
+    do not depend on later records, so a prefix ranks exactly as the prefix campaign would.
+    """
+    obj = objectives.parse_objective(campaign.objective)
+    values = campaign.model_values()
+    out: list[int | None] = []
+    best: int | None = None
+    for i, r in enumerate(campaign.records):
+        good = not r.dropped and objectives.is_valid_raw(obj, r.raw(obj))
+        if good and (best is None or values[i] < values[best]):
+            best = i
+        out.append(best)
+    return out
+
+
+def _check_executions(executions: object) -> None:
+    if isinstance(executions, bool) or not isinstance(executions, int) or executions < 1:
+        raise ValueError(f"executions must be an integer >= 1, got {executions!r}")
+
+
+def _check_batch(batch: object) -> None:
+    if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
+        raise ValueError(f"batch must be an integer >= 1, got {batch!r}")
 
 
 def validate(

@@ -1,4 +1,4 @@
-"""``gp-bo``: Bayesian optimisation with scikit-optimize's Gaussian process (Matern 5/2).
+"""``gp-bo``: Bayesian optimisation with a Gaussian process (Matern 5/2 + noise) and EI.
 
 Phases, each a pure function of (seed, options, told pairs, pending points):
 
@@ -7,52 +7,88 @@ Phases, each a pure function of (seed, options, told pairs, pending points):
    hypercube optimised for centred discrepancy by default, or scrambled Sobol, or uniform).
 2. Fallback: if the design is used up but fewer than ``MIN_TOLD`` points have been told (a big
    first batch), propose uniform draws; a GP cannot be fitted to nothing but pending points.
-3. Model: a fresh ``skopt.Optimizer`` per proposal.
+3. Model, rebuilt for every proposal:
 
-   - The kernel hyperparameters (amplitude, 6 length scales, noise) are fitted by maximum
-     likelihood on the *told* points only, with ``random_state`` derived from (seed, number
-     told). The fit is cached per number told, since told history only grows.
-   - The proposal model is the same GP with those hyperparameters fixed, conditioned on the
-     told points plus every pending point at the constant-liar value ``min(told values)``
-     (skopt's ``cl_min``). The lie pushes the acquisition away from running trials, and
-     keeping the lies out of the hyperparameter fit stops them from shrinking the length
-     scales. Conditioning with fixed hyperparameters is one Cholesky, so a batch of k points
-     costs one likelihood fit plus k acquisition optimisations, not k likelihood fits.
-   - The acquisition (EI by default) is maximised by skopt (``acq_optimizer`` "lbfgs": 10,000
-     random candidates, then L-BFGS from the best 5), ``random_state`` derived from
-     (seed, number told, number pending).
+   - Surrogate: skopt's default GP (``cook_estimator("GP")``): Constant * Matern(nu=2.5) with
+     one length scale per dimension on [0, 1]^dim, a WhiteKernel noise, ``normalize_y``.
+   - Hyperparameters: fitted on the *told* points only, by maximum a posteriori rather than
+     maximum likelihood (below), ``random_state`` derived from (seed, number told), cached per
+     number told since told history only grows.
+   - Proposal model: the same GP with those hyperparameters fixed, conditioned on the told
+     points plus every pending point at the constant-liar value ``min(told values)`` (skopt's
+     ``cl_min``). The lie pushes the acquisition away from running trials, and keeping the
+     lies out of the hyperparameter fit stops them from shrinking the length scales.
+     Conditioning with fixed hyperparameters is one Cholesky, so a batch of k points costs one
+     hyperparameter fit plus k acquisition optimisations, not k fits.
+   - Acquisition (EI by default, skopt's functions) maximised as skopt's ``acq_optimizer``
+     "lbfgs" does: 10,000 uniform candidates, then L-BFGS (20 iterations) from the best 5;
+     ``random_state`` derived from (seed, number told, number pending). The loop is ours
+     rather than a fresh ``skopt.Optimizer`` so that the GP can keep the prior mean below.
 
    ``ask(n)`` is n successive single asks, each seeing the previous ones as pending, which is
    what ``Optimizer.ask(n_points=n, strategy="cl_min")`` does, minus its per-point refits.
 
-Differences from a long-lived ``skopt.Optimizer`` with default settings:
+Two changes to skopt's defaults, both generic (same settings for every objective and system)
+and both measured (see "Evidence" below):
+
+- **Hyperparameter priors** (``length_scale_prior``, ``noise_prior``). With 10-30 points and 8
+  hyperparameters, maximum likelihood is ill-posed: on the simulator it flipped length scales
+  between the bounds 0.01 and 100 from one trial to the next (a dimension at 100 is switched
+  off, one at 0.1 makes the GP forget everything a step away), and with a prior on the length
+  scales alone it fell into the "everything is noise" optimum (noise 1, amplitude 0.01).
+  Log-normal priors fix both, as GPyTorch/BoTorch do by default: length scales on the unit
+  cube with median 0.5 and log-sd 1 (so 0.07..3.7 within two sd), noise variance (in units
+  of the normalised values) with median 0.01 and log-sd 2.3 (one decade per sd); the
+  optimiser starts at the medians.
+- **Pessimistic prior mean** (``prior_mean="max"``). With ``normalize_y`` the GP reverts to the
+  *mean* of the told values away from the data, so in 6-D every unexplored corner looks like
+  an average point with full variance and EI keeps paying for exploration there (on the
+  simulator it proposed box corners four times in a row after 20 trials). Reverting to the
+  *worst* told value instead (De Ath, Fieldsend, Everson, "What do you mean? The role of the
+  mean function in Bayesian optimisation", GECCO 2020, who found it best in higher
+  dimensions) keeps EI's exploration where the model has reason to hope. The hyperparameters
+  are still fitted with the usual mean-centring; only the conditioning uses the worst value.
+
+Optional, off by default: ``y_transform="copula"`` fits the GP to normal quantiles of the
+ranks of the told values (Gaussian copula, Salinas et al. 2020). It turns cliffs and plateaus
+into smooth slopes (useful when a sensor cuts out), but discards magnitudes: it hurt on
+Hartmann-6 (median best after 60 of 6 seeds -2.75 against -3.32), so it is not the default.
+
+Evidence (seeds 0-5, best value found; "old" = skopt defaults as before this change):
+Hartmann-6 after 60: old -3.306, new -3.318 (min -3.32237); after 30 evaluations:
+Levy-6 old 12.7 / new 10.2, Styblinski-Tang-6 -145 / -182 (min -235), log(1 + Rosenbrock-6)
+6.07 / 3.52, log10 shifted sphere -0.86 / -2.00. On the simulator (benchmarks/bench_tuning.py)
+the chosen ‖θ‖ after 30 trials went from about 0.7 to about 0.2.
+
+Differences from a long-lived ``skopt.Optimizer``:
 
 - ``gp_hedge`` cannot accumulate its portfolio gains (they depend on every past model, which a
-  rebuild would have to refit), so with a fresh optimizer it picks EI, LCB or PI uniformly at
-  random (derived seed) at each step.
-- ``gp_n_restarts`` defaults to 0 (skopt: 2): the likelihood is maximised once from skopt's
-  default hyperparameters. At 100 points each random restart costs ~0.25 s on 2 cores (it
-  starts far from the optimum and needs ~90 likelihood evaluations), which alone would break
-  the 0.5 s tell+ask budget; on Hartmann-6 one restart did not find better optima.
+  rebuild would have to refit), so it picks EI, LCB or PI uniformly at random (derived seed)
+  at each step, as a fresh skopt optimizer does.
+- ``gp_n_restarts`` defaults to 0 (skopt: 2): the posterior is maximised once, from the prior
+  medians. At 100 points each random restart costs ~0.25 s on 2 cores, which alone would
+  break the 0.5 s tell+ask budget.
 
 Cost (benchmarks/bench_strategies.py, 2 cores, other jobs running): tell+ask about 0.15 s at 10
-trials and 0.33 s at 100; ``ask(4)`` at 100 about 0.75 s. Two fixes make that possible: BLAS is
-limited to one thread inside a proposal, and ``FastStdGPR`` computes the predictive std of the
-acquisition candidates through a matrix product instead of skopt's three-operand einsum.
-Hartmann-6, EI, seeds 0-7: best after 60 evaluations between -3.18 and -3.32 (min -3.32237).
+trials and 0.33 s at 100. Two fixes make that possible: BLAS is limited to one thread inside a
+proposal, and ``FastStdGPR`` computes the predictive std of the acquisition candidates through
+a matrix product instead of skopt's three-operand einsum.
 """
 
 from __future__ import annotations
 
+import functools
+import math
 import warnings
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-from scipy.stats import qmc
-from skopt import Optimizer
+from scipy.optimize import fmin_l_bfgs_b
+from scipy.stats import norm, qmc, rankdata
+from skopt.acquisition import _gaussian_acquisition, gaussian_acquisition_1D
 from skopt.learning import GaussianProcessRegressor
-from skopt.learning.gaussian_process.kernels import WhiteKernel
-from skopt.utils import cook_estimator
+from skopt.learning.gaussian_process.kernels import ConstantKernel, Matern, WhiteKernel
 from threadpoolctl import threadpool_limits
 
 from tuner.strategies.base import (
@@ -69,8 +105,21 @@ from tuner.strategies.base import (
 ACQ_FUNCS: tuple[str, ...] = ("EI", "gp_hedge", "LCB", "PI")
 ACQ_OPTIMIZERS: tuple[str, ...] = ("lbfgs", "sampling")
 INITIAL_DESIGNS: tuple[str, ...] = ("lhs", "sobol", "random")
+PRIOR_MEANS: tuple[str, ...] = ("max", "mean")
+Y_TRANSFORMS: tuple[str, ...] = ("none", "copula")
 MIN_TOLD: int = 2
 """Told points needed before the GP is used (fewer: uniform fallback draws)."""
+
+LENGTH_SCALE_PRIOR: tuple[float, float] = (0.5, 1.0)
+"""Log-normal prior of each length scale on [0, 1]^dim: (median, sd of the natural log)."""
+
+NOISE_PRIOR: tuple[float, float] = (0.01, 2.3)
+"""Log-normal prior of the noise variance, in units of the normalised values: (median, sd)."""
+
+LENGTH_SCALE_BOUNDS: tuple[float, float] = (0.01, 100.0)
+AMPLITUDE_BOUNDS: tuple[float, float] = (0.01, 1000.0)
+NOISE_BOUNDS: tuple[float, float] = (1e-5, 1e5)
+"""Hyperparameter bounds, as in skopt's ``cook_estimator("GP")``."""
 
 # Stream / key ids for derived seeds; fixed so that stored sessions stay reproducible.
 _KEY_DESIGN = 10
@@ -80,7 +129,12 @@ _KEY_ACQ = 13
 
 
 class GPBOStrategy(Strategy):
-    """GP-based Bayesian optimisation (Matern 5/2 + noise, EI) on [-1, 1]^dim."""
+    """GP-based Bayesian optimisation (Matern 5/2 + noise, EI) on [-1, 1]^dim.
+
+    Priors are ``(median, sd of log)`` pairs, or None for plain maximum likelihood (then the
+    optimiser starts at 1, as skopt's does). ``xi`` / ``kappa`` are EI/PI's and LCB's
+    exploration parameters (skopt's defaults), in units of the (normalised) model values.
+    """
 
     name = "gp-bo"
 
@@ -96,6 +150,12 @@ class GPBOStrategy(Strategy):
         acq_n_points: int = 10_000,
         acq_n_restarts: int = 5,
         gp_n_restarts: int = 0,
+        length_scale_prior: Sequence[float] | None = LENGTH_SCALE_PRIOR,
+        noise_prior: Sequence[float] | None = NOISE_PRIOR,
+        prior_mean: str = "max",
+        y_transform: str = "none",
+        xi: float = 0.01,
+        kappa: float = 1.96,
     ) -> None:
         super().__init__(seed=seed, dim=dim)
         _check_int("n_initial_points", n_initial_points, 0)
@@ -105,6 +165,8 @@ class GPBOStrategy(Strategy):
         _check_choice("initial_point_generator", initial_point_generator, INITIAL_DESIGNS)
         _check_choice("acq_func", acq_func, ACQ_FUNCS)
         _check_choice("acq_optimizer", acq_optimizer, ACQ_OPTIMIZERS)
+        _check_choice("prior_mean", prior_mean, PRIOR_MEANS)
+        _check_choice("y_transform", y_transform, Y_TRANSFORMS)
         self.n_initial_points = n_initial_points
         self.initial_point_generator = initial_point_generator
         self.acq_func = acq_func
@@ -112,7 +174,12 @@ class GPBOStrategy(Strategy):
         self.acq_n_points = acq_n_points
         self.acq_n_restarts = acq_n_restarts
         self.gp_n_restarts = gp_n_restarts
-        self._dimensions = [(LOWER, UPPER)] * self.dim
+        self.length_scale_prior = _check_prior("length_scale_prior", length_scale_prior)
+        self.noise_prior = _check_prior("noise_prior", noise_prior)
+        self.prior_mean = prior_mean
+        self.y_transform = y_transform
+        self.xi = _check_nonneg("xi", xi)
+        self.kappa = _check_nonneg("kappa", kappa)
         self._design = self._make_design()
         self._kernel_cache: tuple[int, Any] | None = None
 
@@ -122,20 +189,8 @@ class GPBOStrategy(Strategy):
         return self._design.copy()
 
     def _make_design(self) -> np.ndarray:
-        n, d = self.n_initial_points, self.dim
-        if n == 0:
-            return np.zeros((0, d))
-        rng = child_seed(self.seed, _KEY_DESIGN)
-        if self.initial_point_generator == "lhs":
-            unit = qmc.LatinHypercube(d=d, optimization="random-cd", rng=rng).random(n)
-        elif self.initial_point_generator == "sobol":
-            with warnings.catch_warnings():
-                # Sobol balance needs n = 2^k; the first n points are still well spread.
-                warnings.simplefilter("ignore", UserWarning)
-                unit = qmc.Sobol(d=d, scramble=True, rng=rng).random(n)
-        else:
-            unit = stream_draws(self.seed, _KEY_DESIGN, n, d)
-        return LOWER + (UPPER - LOWER) * unit
+        return _initial_design(self.initial_point_generator, self.seed, self.n_initial_points,
+                               self.dim)
 
     def _propose(self, told_x: np.ndarray, told_y: np.ndarray, pending: np.ndarray) -> np.ndarray:
         used = np.concatenate([told_x, pending])
@@ -151,19 +206,35 @@ class GPBOStrategy(Strategy):
         with threadpool_limits(limits=1, user_api="blas"):
             return self._model_proposal(told_x, told_y, pending)
 
+    def _transform(self, told_y: np.ndarray) -> np.ndarray:
+        """Model values (n,) -> the values the GP is fitted to (n,), strictly monotone."""
+        if self.y_transform == "none" or told_y.shape[0] < 2:
+            return told_y
+        ranks = rankdata(told_y)  # ties (e.g. penalised trials) share their mean rank
+        return norm.ppf((ranks - 0.5) / told_y.shape[0])
+
     def _fixed_kernel(self, told_x: np.ndarray, told_y: np.ndarray) -> Any:
-        """Kernel with hyperparameters fitted on the told points (cached per count)."""
+        """Kernel with hyperparameters fitted (MAP) on the told points (cached per count)."""
         n = told_x.shape[0]
         if self._kernel_cache is not None and self._kernel_cache[0] == n:
             return self._kernel_cache[1]
-        # cook_estimator("GP") is skopt's default surrogate: Constant * Matern(nu=2.5) with
-        # per-dimension length scales, a fitted WhiteKernel noise and normalize_y=True.
-        est = cook_estimator(
-            "GP",
-            space=self._dimensions,
-            random_state=child_seed(self.seed, _KEY_HYPER, n),
+        ls0 = 1.0 if self.length_scale_prior is None else self.length_scale_prior[0]
+        noise0 = 1.0 if self.noise_prior is None else self.noise_prior[0]
+        # cook_estimator("GP")'s kernel, started at the prior medians.
+        kernel = ConstantKernel(1.0, AMPLITUDE_BOUNDS) * Matern(
+            length_scale=np.full(self.dim, ls0),
+            length_scale_bounds=[LENGTH_SCALE_BOUNDS] * self.dim,
+            nu=2.5,
+        ) + WhiteKernel(noise_level=noise0, noise_level_bounds=NOISE_BOUNDS)
+        est = GaussianProcessRegressor(
+            kernel=kernel,
+            normalize_y=True,
+            noise="gaussian",
             n_restarts_optimizer=self.gp_n_restarts,
+            random_state=child_seed(self.seed, _KEY_HYPER, n),
         )
+        if self.length_scale_prior is not None or self.noise_prior is not None:
+            est.optimizer = _map_optimizer(self.length_scale_prior, self.noise_prior)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # ConvergenceWarning at hyperparameter bounds
             est.fit(_to_unit(told_x), told_y)
@@ -176,33 +247,108 @@ class GPBOStrategy(Strategy):
     def _model_proposal(
         self, told_x: np.ndarray, told_y: np.ndarray, pending: np.ndarray
     ) -> np.ndarray:
+        n_told, n_pend = told_x.shape[0], pending.shape[0]
+        y = self._transform(told_y)
+        kernel = self._fixed_kernel(told_x, y)
+        xs = _to_unit(np.concatenate([told_x, pending]))
+        ys = np.concatenate([y, np.full(n_pend, float(np.min(y)))])  # constant liar, cl_min
+        if self.prior_mean == "max":
+            # The scale of the hyperparameter fit (normalize_y on the told values), but the GP
+            # reverts to the worst told value away from the data instead of to their mean.
+            scale = float(np.std(y)) or 1.0
+            ys = (ys - float(np.max(y))) / scale
         gp = FastStdGPR(
-            kernel=self._fixed_kernel(told_x, told_y),
+            kernel=kernel,
             optimizer=None,  # hyperparameters stay as fitted on the told points
-            normalize_y=True,
+            normalize_y=self.prior_mean == "mean",
             noise="gaussian",  # the kernel has its WhiteKernel; skopt zeroes it for predictions
         )
-        opt = Optimizer(
-            self._dimensions,
-            base_estimator=gp,
-            n_initial_points=0,
-            acq_func=self.acq_func,
-            acq_optimizer=self.acq_optimizer,
-            acq_optimizer_kwargs={
-                "n_points": self.acq_n_points,
-                "n_restarts_optimizer": self.acq_n_restarts,
-                "n_jobs": 1,
-            },
-            random_state=child_seed(self.seed, _KEY_ACQ, told_x.shape[0], pending.shape[0]),
-        )
-        lie = float(np.min(told_y))  # constant liar, cl_min
-        xs = np.concatenate([told_x, pending])
-        ys = np.concatenate([told_y, np.full(pending.shape[0], lie)])
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # skopt warns when it replaces a duplicate
-            opt.tell(xs.tolist(), ys.tolist())
-            theta = opt.ask()
+            warnings.simplefilter("ignore")
+            gp.fit(xs, ys)
+        rng = np.random.default_rng(child_seed(self.seed, _KEY_ACQ, n_told, n_pend))
+        acq = self.acq_func
+        if acq == "gp_hedge":
+            # A fresh portfolio has no gains yet, so skopt would pick uniformly among the three.
+            acq = ("EI", "LCB", "PI")[int(rng.integers(3))]
+        kwargs = {"xi": self.xi, "kappa": self.kappa}
+        y_opt = float(np.min(ys))
+        cands = rng.random((self.acq_n_points, self.dim))
+        values = _gaussian_acquisition(cands, gp, y_opt, acq, acq_func_kwargs=kwargs)
+        if self.acq_optimizer == "sampling":
+            best = cands[int(np.argmin(values))]
+        else:
+            starts = cands[np.argsort(values, kind="stable")[: self.acq_n_restarts]]
+            found = []
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                for x0 in starts:
+                    x, f, _ = fmin_l_bfgs_b(
+                        gaussian_acquisition_1D,
+                        x0,
+                        args=(gp, y_opt, acq, kwargs),
+                        bounds=[(0.0, 1.0)] * self.dim,
+                        approx_grad=False,
+                        maxiter=20,
+                    )
+                    found.append((float(np.ravel(f)[0]), x))
+            best = min(found, key=lambda r: r[0])[1]
+        theta = LOWER + (UPPER - LOWER) * np.clip(best, 0.0, 1.0)
         return np.clip(np.asarray(theta, dtype=np.float64), LOWER, UPPER)
+
+
+@functools.lru_cache(maxsize=256)
+def _initial_design(generator: str, seed: int, n: int, d: int) -> np.ndarray:
+    """The initial design, shape (n, d) in [-1, 1]^d, read-only.
+
+    Cached because a campaign rebuilds its strategy before every ask, and the optimised Latin
+    hypercube is not free: 0.04 s for 10 points in 6-D, 2.7 s for 3 (random-cd struggles).
+    """
+    if n == 0:
+        unit = np.zeros((0, d))
+    elif generator == "lhs":
+        rng = child_seed(seed, _KEY_DESIGN)
+        unit = qmc.LatinHypercube(d=d, optimization="random-cd", rng=rng).random(n)
+    elif generator == "sobol":
+        with warnings.catch_warnings():
+            # Sobol balance needs n = 2^k; the first n points are still well spread.
+            warnings.simplefilter("ignore", UserWarning)
+            unit = qmc.Sobol(d=d, scramble=True, rng=child_seed(seed, _KEY_DESIGN)).random(n)
+    else:
+        unit = stream_draws(seed, _KEY_DESIGN, n, d)
+    design = LOWER + (UPPER - LOWER) * unit
+    design.setflags(write=False)
+    return design
+
+
+def _map_optimizer(
+    ls_prior: tuple[float, float] | None, noise_prior: tuple[float, float] | None
+) -> Any:
+    """A scikit-learn GP ``optimizer``: minimise -log likelihood - log prior with L-BFGS-B.
+
+    The GP's ``theta`` is log([amplitude, length scales (dim), noise]) for
+    Constant * Matern + White; each prior is Gaussian in log space (log-normal in the value).
+    """
+
+    def optimizer(obj_func: Any, initial_theta: np.ndarray, bounds: np.ndarray) -> Any:
+        n = len(initial_theta)
+        mu, prec = np.zeros(n), np.zeros(n)
+        if ls_prior is not None:
+            mu[1 : n - 1] = math.log(ls_prior[0])
+            prec[1 : n - 1] = 1.0 / ls_prior[1] ** 2
+        if noise_prior is not None:
+            mu[n - 1] = math.log(noise_prior[0])
+            prec[n - 1] = 1.0 / noise_prior[1] ** 2
+
+        def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
+            value, grad = obj_func(theta, eval_gradient=True)
+            dev = theta - mu
+            return value + 0.5 * float(np.sum(prec * dev**2)), grad + prec * dev
+
+        x, fval, _ = fmin_l_bfgs_b(objective, initial_theta, bounds=bounds)
+        return x, fval
+
+    return optimizer
 
 
 class FastStdGPR(GaussianProcessRegressor):
@@ -252,3 +398,22 @@ def _check_int(label: str, value: object, minimum: int) -> None:
 def _check_choice(label: str, value: object, choices: tuple[str, ...]) -> None:
     if value not in choices:
         raise ValueError(f"unknown {label} {value!r}; choose one of {', '.join(choices)}")
+
+
+def _check_nonneg(label: str, value: object) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not value >= 0:
+        raise ValueError(f"{label} must be a number >= 0, got {value!r}")
+    return float(value)
+
+
+def _check_prior(label: str, value: Sequence[float] | None) -> tuple[float, float] | None:
+    """None, or a (median > 0, sd > 0) pair of finite numbers (a JSON list is fine)."""
+    if value is None:
+        return None
+    try:
+        median, sd = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{label} must be None or a pair (median, sd), got {value!r}") from None
+    if not (math.isfinite(median) and math.isfinite(sd) and median > 0 and sd > 0):
+        raise ValueError(f"{label} needs a finite median > 0 and sd > 0, got {value!r}")
+    return median, sd

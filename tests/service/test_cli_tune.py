@@ -1,0 +1,71 @@
+"""``apetune tune``: the real CLI in-process (typer's CliRunner), its JSON and its errors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from service.cli import app
+
+BUDGET = 3
+
+
+def _tune(*args: str):
+    return CliRunner().invoke(app, ["tune", *args])
+
+
+@pytest.mark.parametrize("strategy", ["random", "gp-bo"])
+def test_tune_writes_the_result_json(tmp_path: Path, strategy: str) -> None:
+    out = tmp_path / "tune.json"
+    result = _tune(
+        "--system", "sim", "--model", "DNRC", "--objective", "ape", "--strategy", strategy,
+        "--budget", str(BUDGET), "--executions", "2", "--seed", "1", "--validate", "5",
+        "--json", str(out),
+    )
+    assert result.exit_code == 0, result.output
+    payload = json.loads(out.read_text())
+    best = payload["best"]
+    assert len(best["theta"]) == 6 and all(-1.0 <= u <= 1.0 for u in best["theta"])
+    assert set(best["params"]) == {f"theta_{i}" for i in range(1, 7)}
+    assert best["objective"] == pytest.approx(best["metrics"]["ape"])
+    history = payload["history"]
+    assert len(history) == BUDGET
+    assert [h["trial"] for h in history] == list(range(BUDGET))
+    # best is the lowest APE of the trials that were not dropped
+    kept = [h for h in history if not h["dropped"]]
+    assert best["objective"] == min(h["objective"] for h in kept)
+    v = payload["validation"]
+    assert v["executions"] == 5
+    low, high = v["sse_ci95"]
+    assert low < v["sse_mean"] < high
+    assert (payload["objective"], payload["strategy"], payload["budget"]) == (
+        "ape", strategy, BUDGET)
+    assert "validation SSE" in result.output
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--budget", "0"], "--budget must be at least 1"),
+        (["--objective", "xyz"], "unknown objective 'xyz'"),
+        (["--strategy", "nope"], "unknown strategy 'nope'"),
+        (["--model", "Q"], "unknown sensor model 'Q'"),
+        (["--executions", "0"], "--executions must be at least 1"),
+    ],
+)
+def test_bad_arguments_give_a_one_line_error(args: list[str], message: str) -> None:
+    base = {"--model": "DN", "--budget": "2", "--executions": "1", "--validate": "0"}
+    for flag, value in zip(args[::2], args[1::2], strict=True):
+        base[flag] = value
+    result = _tune(*[x for kv in base.items() for x in kv])
+    assert result.exit_code not in (0, None)
+    assert result.exit_code == 2
+    lines = [line for line in result.output.splitlines() if line.strip()]
+    errors = [line for line in lines if line.startswith("error:")]
+    assert len(errors) == 1, result.output
+    assert message in errors[0]
+    assert "Traceback" not in result.output
+    assert isinstance(result.exception, SystemExit)
