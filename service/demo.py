@@ -148,14 +148,22 @@ class Api:
         self.http = httpx.Client(base_url=base, headers=headers, timeout=30.0)
 
     def get(self, path: str, **params: Any) -> Any:
-        r = self.http.get(path, params=params or None)
-        r.raise_for_status()
-        return r.json()
+        return self._answer("GET", path, self._send(self.http.get, path, params=params or None))
 
     def post(self, path: str, body: dict[str, Any]) -> Any:
-        r = self.http.post(path, json=body)
+        return self._answer("POST", path, self._send(self.http.post, path, json=body))
+
+    @staticmethod
+    def _send(method: Callable[..., httpx.Response], path: str, **kw: Any) -> httpx.Response:
+        try:
+            return method(path, **kw)
+        except httpx.HTTPError as exc:
+            raise DemoError(f"the embedded server did not answer {path}: {exc}") from None
+
+    @staticmethod
+    def _answer(verb: str, path: str, r: httpx.Response) -> Any:
         if r.status_code >= 400:
-            raise DemoError(f"POST {path} failed ({r.status_code}): {r.text}")
+            raise DemoError(f"{verb} {path} failed ({r.status_code}): {r.text[:500]}")
         return r.json()
 
     def close(self) -> None:

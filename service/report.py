@@ -439,9 +439,10 @@ def ape_sse_figure(an: Analyses) -> dict[str, Any]:
 
 
 def partition_figure(an: Analyses) -> dict[str, Any]:
-    """Fig. 4: mean SSE of the top 1 - r trials by each approach: 4 traces (SSE, APE, SOL, AOL)."""
+    """Fig. 4: mean SSE of the top 1 - r trials by each approach: 4 traces (APE, SOL, AOL, then
+    SSE, the ideal, drawn last and dashed so that an approach matching it still shows it)."""
     data = []
-    for name in ("sse", "ape", "sol", "aol"):
+    for name in ("ape", "sol", "aol", "sse"):
         data.append({
             "type": "scatter", "mode": "lines+markers", "name": LABELS[name],
             "x": list(PARTITION_RS), "y": an.partitions[name],

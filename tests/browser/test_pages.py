@@ -139,7 +139,7 @@ def test_campaign_page_plots_and_numbers_match_the_api(site: Site, page: Page,
     assert scatter["traces"][0]["x"] == len(kept) == scatter["points"]
     part = page.figure("partition")
     assert part and [t["name"] for t in part["traces"]] == [
-        "SSE (ground truth)", "APE", "SOL", "AOL"]
+        "APE", "SOL", "AOL", "SSE (ground truth)"]
     assert all(t["x"] == t["y"] == len(report.PARTITION_RS) for t in part["traces"])
     boot = page.figure("bootstrap")
     assert boot and len(boot["traces"]) == 6  # three ±3σ bands, three means
