@@ -37,9 +37,11 @@ _PLOTLY_LOCK = threading.Lock()
 
 def _parse_id(text: str | None) -> int | None:
     """A campaign id from the URL, or None if it cannot be one (the page is then a 404)."""
-    if text is None or not text.strip().isdigit():
+    text = (text or "").strip()
+    # ASCII digits only: str.isdigit() accepts "²", which int() refuses.
+    if not text or len(text) > 12 or not all("0" <= ch <= "9" for ch in text):
         return None
-    value = int(text.strip())
+    value = int(text)
     return value if 1 <= value <= _MAX_ID else None
 
 

@@ -146,8 +146,8 @@ class Analyses:
     bootstrap: dict[int, dict[str, tuple[float, float]]]
 
 
-# Bootstraps take ~1 s of CPU whatever the size (100 resamples x N x 3 SciPy calls), and a live
-# page polls every 2 s: keep results until the campaign's completed trials change.
+# A bootstrap is 100 resamples x N x 3 τ-b: 0.1 s of CPU for 30 trials, 0.4 s for 1,000, and
+# a live page polls every 2 s: keep results until the campaign's completed trials change.
 _CACHE: OrderedDict[tuple[Any, ...], Analyses] = OrderedDict()
 #: whole campaign reports by everything they depend on (``campaign_report``); never modified
 _REPORTS: OrderedDict[tuple[Any, ...], dict[str, Any]] = OrderedDict()

@@ -201,6 +201,7 @@ def test_pages_of_every_state_render_and_unknown_ids_are_404(
         assert r.status_code == 303 and r.headers["location"].startswith(
             f"/campaigns/{filled['ape']}")
         for url in ("/campaigns/9999", "/campaigns/abc", "/campaigns/0", "/nope",
+                    "/campaigns/%C2%B2", "/campaigns/99999999999999999999",
                     f"/compare?a={filled['ape']}&b=9999"):
             r = c.get(url)
             assert r.status_code == 404 and "<html" in r.text, url
@@ -288,3 +289,31 @@ def test_apetune_report_from_a_server(
     _assert_self_contained(out.read_text())
     r = runner.invoke(cli_app, ["report", "--campaign", "999", "--url", http_server])
     assert r.exit_code == 1 and "999" in r.output
+
+
+@pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)
+def test_no_url_makes_a_page_fail(engine: Engine) -> None:
+    """Whatever is in the URL, a page answers 2xx/3xx/4xx, never a 500."""
+    from urllib.parse import quote
+
+    from hypothesis import HealthCheck, given
+    from hypothesis import settings as hsettings
+    from hypothesis import strategies as st
+
+    app = create_app(engine=engine, start_engine=False)
+    ids = st.integers(-(2**65), 2**65).map(str) | st.text(max_size=14)
+    with TestClient(app, raise_server_exceptions=False) as client:
+
+        @hsettings(max_examples=150, deadline=None,
+                   suppress_health_check=[HealthCheck.function_scoped_fixture])
+        @given(a=ids, b=ids, margin=st.text(max_size=6) | st.floats().map(str))
+        def check(a: str, b: str, margin: str) -> None:
+            for url in (f"/campaigns/{quote(a, safe='') or '_'}",
+                        f"/compare?a={quote(a)}&b={quote(b)}&margin={quote(margin)}",
+                        f"/api/campaigns/{quote(a, safe='') or '_'}/report",
+                        f"/api/campaigns/{quote(a, safe='') or '_'}/validation",
+                        f"/api/compare?a={quote(a)}&b={quote(b)}"):
+                r = client.get(url, follow_redirects=False)
+                assert r.status_code < 500, (url, r.status_code, r.text[:300])
+
+        check()
