@@ -326,6 +326,7 @@ class ValidationView:
     theta: list[float]
     params: dict[str, Any]
     executions: int
+    executions_recorded: int
     sse: list[float | None]
     agents: list[str]
     sse_mean: float | None
@@ -335,8 +336,6 @@ class ValidationView:
     @property
     def status(self) -> str:
         return self.validation.status
-
-    executions_recorded: int
 
     @property
     def complete(self) -> bool:
