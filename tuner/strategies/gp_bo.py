@@ -10,7 +10,8 @@ Phases, each a pure function of (seed, options, told pairs, pending points):
 3. Model, rebuilt for every proposal:
 
    - Surrogate: skopt's default GP (``cook_estimator("GP")``): Constant * Matern(nu=2.5) with
-     one length scale per dimension on [0, 1]^dim, a WhiteKernel noise, ``normalize_y``.
+     one length scale per dimension on [0, 1]^dim, a WhiteKernel noise, ``normalize_y``. It is
+     fitted to the told model values after ``y_transform`` (below), a monotone map.
    - Hyperparameters: fitted on the *told* points only, by maximum a posteriori rather than
      maximum likelihood (below), ``random_state`` derived from (seed, number told), cached per
      number told since told history only grows.
@@ -28,8 +29,8 @@ Phases, each a pure function of (seed, options, told pairs, pending points):
    ``ask(n)`` is n successive single asks, each seeing the previous ones as pending, which is
    what ``Optimizer.ask(n_points=n, strategy="cl_min")`` does, minus its per-point refits.
 
-Two changes to skopt's defaults, both generic (same settings for every objective and system)
-and both measured (see "Evidence" below):
+Three changes to skopt's defaults, all generic (the same settings for every objective, system
+and model; nothing here knows where an optimum is) and all measured (see "Evidence" below):
 
 - **Hyperparameter priors** (``length_scale_prior``, ``noise_prior``). With 10-30 points and 8
   hyperparameters, maximum likelihood is ill-posed: on the simulator it flipped length scales
@@ -48,17 +49,35 @@ and both measured (see "Evidence" below):
   mean function in Bayesian optimisation", GECCO 2020, who found it best in higher
   dimensions) keeps EI's exploration where the model has reason to hope. The hyperparameters
   are still fitted with the usual mean-centring; only the conditioning uses the worst value.
+- **Output power transform** (``y_transform="power"``): the GP is fitted to a Yeo-Johnson
+  transform of the standardised values, lambda by maximum likelihood (scikit-learn's
+  ``PowerTransformer``), as HEBO does (Cowen-Rivers et al., JAIR 2022). It is strictly
+  monotone, so rankings and the optimum are unchanged; it tempers skewed values such as a
+  sensor cutting out (a cliff of +0.9 decades of APE). On the standard functions below it is
+  neutral (better on Levy, worse on Rosenbrock, equal elsewhere); on the simulator it made
+  APE and SSE tuning more reliable on DNRC and AOL tuning slightly worse. It was chosen with
+  the simulator in view, which is why the neutral standard-function results are given here.
 
 Optional, off by default: ``y_transform="copula"`` fits the GP to normal quantiles of the
 ranks of the told values (Gaussian copula, Salinas et al. 2020). It turns cliffs and plateaus
-into smooth slopes (useful when a sensor cuts out), but discards magnitudes: it hurt on
-Hartmann-6 (median best after 60 of 6 seeds -2.75 against -3.32), so it is not the default.
+into smooth slopes, but discards magnitudes: with the old settings it hurt on Hartmann-6
+(median best after 60 of 6 seeds -2.75 against -3.31), so it is not the default.
 
-Evidence (seeds 0-5, best value found; "old" = skopt defaults as before this change):
-Hartmann-6 after 60: old -3.306, new -3.318 (min -3.32237); after 30 evaluations:
-Levy-6 old 12.7 / new 10.2, Styblinski-Tang-6 -145 / -182 (min -235), log(1 + Rosenbrock-6)
-6.07 / 3.52, log10 shifted sphere -0.86 / -2.00. On the simulator (benchmarks/bench_tuning.py)
-the chosen ‖θ‖ after 30 trials went from about 0.7 to about 0.2.
+Evidence: best value found, median over seeds ("old" = skopt's defaults as before these
+changes, seeds 0-5; "priors+max" without and "new" with the power transform, seeds 0-11):
+
+=============================  ======  ==========  ======  ========
+function (6-D)                 budget  old         p.+max  new
+=============================  ======  ==========  ======  ========
+Hartmann-6 (min -3.32237)      60      -3.306      -3.315  -3.317
+Levy                           30      12.7        5.0     4.1
+Styblinski-Tang (min -235)     30      -145        -184    -186
+log(1 + Rosenbrock)            30      6.07        3.44    3.74
+log10 shifted sphere           30      -0.86       -1.61   -1.60
+=============================  ======  ==========  ======  ========
+
+On the simulator (benchmarks/bench_tuning.py, 5 seeds) the chosen ‖θ‖ after 30 trials went
+from about 0.7 (old) to about 0.2.
 
 Differences from a long-lived ``skopt.Optimizer``:
 
@@ -69,10 +88,12 @@ Differences from a long-lived ``skopt.Optimizer``:
   medians. At 100 points each random restart costs ~0.25 s on 2 cores, which alone would
   break the 0.5 s tell+ask budget.
 
-Cost (benchmarks/bench_strategies.py, 2 cores, other jobs running): tell+ask about 0.15 s at 10
-trials and 0.33 s at 100. Two fixes make that possible: BLAS is limited to one thread inside a
-proposal, and ``FastStdGPR`` computes the predictive std of the acquisition candidates through
-a matrix product instead of skopt's three-operand einsum.
+Cost (benchmarks/bench_strategies.py, 2 cores shared with other jobs, median of 5): tell+ask
+0.09-0.17 s at 10 trials and 0.20-0.38 s at 100 (budget 0.5 s); ``ask(4)`` at 100 0.66-1.1 s.
+Two fixes make that possible: BLAS is limited to one thread inside a proposal, and
+``FastStdGPR`` computes the predictive std of the acquisition candidates through a matrix
+product instead of skopt's three-operand einsum. The initial design is cached per
+(generator, seed, size), since a campaign rebuilds its strategy before every ask.
 """
 
 from __future__ import annotations
@@ -86,6 +107,7 @@ from typing import Any
 import numpy as np
 from scipy.optimize import fmin_l_bfgs_b
 from scipy.stats import norm, qmc, rankdata
+from sklearn.preprocessing import PowerTransformer
 from skopt.acquisition import _gaussian_acquisition, gaussian_acquisition_1D
 from skopt.learning import GaussianProcessRegressor
 from skopt.learning.gaussian_process.kernels import ConstantKernel, Matern, WhiteKernel
@@ -106,7 +128,7 @@ ACQ_FUNCS: tuple[str, ...] = ("EI", "gp_hedge", "LCB", "PI")
 ACQ_OPTIMIZERS: tuple[str, ...] = ("lbfgs", "sampling")
 INITIAL_DESIGNS: tuple[str, ...] = ("lhs", "sobol", "random")
 PRIOR_MEANS: tuple[str, ...] = ("max", "mean")
-Y_TRANSFORMS: tuple[str, ...] = ("none", "copula")
+Y_TRANSFORMS: tuple[str, ...] = ("none", "copula", "power")
 MIN_TOLD: int = 2
 """Told points needed before the GP is used (fewer: uniform fallback draws)."""
 
@@ -153,7 +175,7 @@ class GPBOStrategy(Strategy):
         length_scale_prior: Sequence[float] | None = LENGTH_SCALE_PRIOR,
         noise_prior: Sequence[float] | None = NOISE_PRIOR,
         prior_mean: str = "max",
-        y_transform: str = "none",
+        y_transform: str = "power",
         xi: float = 0.01,
         kappa: float = 1.96,
     ) -> None:
@@ -210,6 +232,14 @@ class GPBOStrategy(Strategy):
         """Model values (n,) -> the values the GP is fitted to (n,), strictly monotone."""
         if self.y_transform == "none" or told_y.shape[0] < 2:
             return told_y
+        if self.y_transform == "power":
+            if np.ptp(told_y) == 0:
+                return told_y
+            # Standardised first, as HEBO does, so that lambda does not depend on the units.
+            z = (told_y - told_y.mean()) / told_y.std()
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # lambda search overflow on extreme data
+                return PowerTransformer(method="yeo-johnson").fit_transform(z[:, None])[:, 0]
         ranks = rankdata(told_y)  # ties (e.g. penalised trials) share their mean rank
         return norm.ppf((ranks - 0.5) / told_y.shape[0])
 
