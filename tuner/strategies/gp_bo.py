@@ -76,8 +76,8 @@ log(1 + Rosenbrock)            30      6.07        3.44    3.74
 log10 shifted sphere           30      -0.86       -1.61   -1.60
 =============================  ======  ==========  ======  ========
 
-On the simulator (benchmarks/bench_tuning.py, 5 seeds) the chosen ‖θ‖ after 30 trials went
-from about 0.7 (old) to about 0.2.
+On the simulator (benchmarks/bench_tuning.py, 5 seeds, APE, 30 trials) the median ‖θ‖ of the
+chosen trial went from 0.76 (old, DNRC) to 0.13-0.18 (new, DN/DNR/DNRC); the optimum is 0.
 
 Differences from a long-lived ``skopt.Optimizer``:
 
