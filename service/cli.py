@@ -226,7 +226,7 @@ def tune(
         obj = objectives.parse_objective(objective)
         sys_ = _system(system, model, context)
         objectives.require_ground_truth(obj, sys_.has_ground_truth)
-        options = {"acquisition": acquisition} if acquisition else {}
+        options = {"acq_func": acquisition} if acquisition else {}
         start = time.perf_counter()
         with progress_bar(f"tune {sys_.label} by {obj.value}", budget) as update:
             campaign = tuning.run_campaign(

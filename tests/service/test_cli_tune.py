@@ -46,6 +46,16 @@ def test_tune_writes_the_result_json(tmp_path: Path, strategy: str) -> None:
     assert "validation SSE" in result.output
 
 
+def test_acquisition_option_reaches_gp_bo(tmp_path: Path) -> None:
+    out = tmp_path / "lcb.json"
+    result = _tune(
+        "--model", "DN", "--strategy", "gp-bo", "--acquisition", "LCB", "--budget", "3",
+        "--executions", "1", "--validate", "0", "--json", str(out),
+    )
+    assert result.exit_code == 0, result.output
+    assert len(json.loads(out.read_text())["history"]) == 3
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [
