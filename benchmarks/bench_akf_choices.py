@@ -21,9 +21,11 @@ CONFIGS: dict[str, AKFConfig] = {
     "eq12_free_q_small_floor": AKFConfig(
         r_method="residual", q_floor_scale=0.01, q_ceiling_scale=None
     ),
-    "innovation_free_q": AKFConfig(q_ceiling_scale=None),
-    "innovation_q_band_0.5_1": AKFConfig(q_floor_scale=0.5),
-    "chosen_innovation_q_band": AKFConfig(),
+    "innovation_free_q": AKFConfig(r_method="innovation", q_ceiling_scale=None),
+    "innovation_q_band_0.5_1": AKFConfig(r_method="innovation", q_floor_scale=0.5),
+    "innovation_q_band": AKFConfig(r_method="innovation"),
+    "lag_free_q": AKFConfig(r_method="lag", q_ceiling_scale=None),
+    "chosen_lag_q_band": AKFConfig(),
 }
 
 
@@ -37,6 +39,7 @@ def main() -> None:
         i5 = res["r"].index(0.5)
         out[name] = {
             "sse_r0": res["sse"][0],
+            "ape_r0": res["ape"][0],
             "sse_r0.5": res["sse"][i5],
             "ape_r0.5": res["ape"][i5],
             "both_increase": bool(

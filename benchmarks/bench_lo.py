@@ -33,6 +33,34 @@ PAPER_CLEAR = {
 }
 
 
+def measure_lo(
+    context: str = "clear", params_name: str = "paper", executions: int = 3, repeats: int = 3
+) -> dict[str, object]:
+    """Record ``executions`` runs (untimed), then time their replay; median over repeats."""
+    params = PAPER_CLEAR if params_name == "paper" else LO_SPACE.to_physical(np.zeros(6))
+    backend = LOBackend(context)
+    rng = np.random.default_rng(0)
+    recordings = [backend.record(rng, MotionProfile()) for _ in range(executions)]
+    # Each lidar's first scan has no predecessor; every later scan is one registration.
+    registrations = sum(
+        len(r.sensor_t) - len(np.unique(r.sensor["lidar"])) for r in recordings
+    )
+    backend.observe(recordings[0], params)  # warm-up (imports, Open3D thread pool)
+    rates, accepted = [], 0
+    for _ in range(repeats):
+        start = time.perf_counter()
+        accepted = sum(len(backend.observe(r, params)[0]) for r in recordings)
+        rates.append(registrations / (time.perf_counter() - start))
+    return {
+        "lo_scans_per_s": round(statistics.median(rates), 1),
+        "context": context,
+        "params": params,
+        "registrations": registrations,
+        "accepted": accepted,
+        "repeats": repeats,
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--context", default="clear", choices=["clear", "clutter"])
@@ -40,34 +68,7 @@ def main() -> None:
     ap.add_argument("--executions", type=int, default=3)
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
-
-    params = PAPER_CLEAR if args.params == "paper" else LO_SPACE.to_physical(np.zeros(6))
-    backend = LOBackend(args.context)
-    rng = np.random.default_rng(0)
-    recordings = [backend.record(rng, MotionProfile()) for _ in range(args.executions)]
-    # Each lidar's first scan has no predecessor; every later scan is one registration.
-    registrations = sum(
-        len(r.sensor_t) - len(np.unique(r.sensor["lidar"])) for r in recordings
-    )
-    backend.observe(recordings[0], params)  # warm-up (imports, Open3D thread pool)
-    rates, accepted = [], 0
-    for _ in range(args.repeats):
-        start = time.perf_counter()
-        accepted = sum(len(backend.observe(r, params)[0]) for r in recordings)
-        rates.append(registrations / (time.perf_counter() - start))
-    print(
-        json.dumps(
-            {
-                "lo_scans_per_s": round(statistics.median(rates), 1),
-                "context": args.context,
-                "params": params,
-                "registrations": registrations,
-                "accepted": accepted,
-                "repeats": args.repeats,
-            }
-        )
-    )
-
+    print(json.dumps(measure_lo(args.context, args.params, args.executions, args.repeats)))
 
 if __name__ == "__main__":
     main()

@@ -44,23 +44,20 @@ PAPER_CARPET: dict[str, int | float] = {
 }
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--context", default="carpet")
-    args = ap.parse_args()
+def measure_vo(repeats: int = 3, context: str = "carpet") -> dict[str, object]:
+    """Render one execution per repeat and time the pipeline on it; medians over repeats."""
     VO_SPACE.to_theta(PAPER_CARPET)  # in range
     cam = CameraModel()
     profile = MotionProfile()
     t = profile.time_grid(1.0 / cam.fps)
     rng = np.random.default_rng(0)
     pose = integrate_pose(t, true_velocity(profile, RobotDynamics(), t, rng)[0])
-    floor = floor_map(args.context)  # built (and cached) outside the timing
+    floor = floor_map(context)  # built (and cached) outside the timing
     params = VOParams.from_physical(PAPER_CARPET)
     akf = AKFConfig()
     clock = np.arange(int(np.floor(t[-1] / akf.dt)) + 1) * akf.dt
     render_rates, rates, counts = [], [], []
-    for _ in range(args.repeats):
+    for _ in range(repeats):
         start = time.perf_counter()
         frames = cam.render(floor, t, pose, rng)
         render_rates.append(len(t) / (time.perf_counter() - start))
@@ -70,19 +67,26 @@ def main() -> None:
         run_akf(obs[None], mask[None], akf)
         rates.append(len(t) / (time.perf_counter() - start))
         counts.append(len(times))
-    print(json.dumps({
+    return {
         "vo_frames_per_s": round(statistics.median(rates), 1),
         "vo_render_frames_per_s": round(statistics.median(render_rates), 1),
         "frames": len(t),
         "observations": counts[-1],
-        "context": args.context,
+        "context": context,
         "params": PAPER_CARPET,
         "opencv": cv2.__version__,
         "opencv_threads": cv2.getNumThreads(),
         "cpus": os.cpu_count(),
         "machine": platform.machine(),
-    }))
+    }
 
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--context", default="carpet")
+    args = ap.parse_args()
+    print(json.dumps(measure_vo(args.repeats, args.context)))
 
 if __name__ == "__main__":
     main()

@@ -22,7 +22,10 @@ Choices the paper leaves open, and why (also in docs/METHOD.md):
   gain collapses, and the filter lags every change of speed: SSE would be worst where APE is
   best, and a tuner would walk straight there. Q is floored per axis at ``(q_floor_scale *
   max_accel * dt)²``: the velocity change of the robot's largest acceleration over one step,
-  which the filter must always be able to follow. This is physical, not a tuning knob.
+  which the filter must always be able to follow. This is physical, not a tuning knob. By
+  default Q is also capped at the same value (``q_ceiling_scale = 1``), so it is held at the
+  bound: with Q free above the floor, innovation matching trades Q against R and runs away
+  (``benchmarks/bench_akf_choices.py``).
 * **R floor.** ``r_floor`` (default 1e-10 per axis) keeps R positive definite when residuals
   vanish; it is far below any sensor's noise.
 * **Diagonal or full.** By default only the diagonals of the window estimates are used: the
@@ -30,11 +33,12 @@ Choices the paper leaves open, and why (also in docs/METHOD.md):
   noisy and can lose definiteness. ``diagonal=False`` uses the full symmetric estimate with
   eigenvalues floored.
 * **Windows.** ``W_Q = W_R = 20`` updates (0.1 s at 200 Hz): long enough to average noise, short
-  enough to follow the speed-dependent R across the profile's 1-3 s segments. Windows are
-  pre-filled with the initial Q/R so estimates start at the initial values, not at zero.
-* **Initial values.** ``x0 = 0`` (the robot starts at rest, Sec. IV-D), ``P0 = 1e-2 I``,
-  ``Q = floor``, ``R = 1e-2 I``: pessimistic, so the first second of standing still lets R fall
-  to what the sensor really delivers.
+  enough to follow the speed-dependent R across the profile's 1-3 s segments. Until a window
+  is full its estimate is the mean of the samples it has, so the initial R is forgotten after
+  the first update.
+* **Initial values.** ``x0 = 0`` (the robot starts at rest, Sec. IV-D), ``P0 = 1e-4 I``
+  (0.01 m/s), ``Q = floor``, ``R = 1e-2 I``: a pessimistic R that the first second of standing
+  still replaces by what the sensor really delivers.
 
 With ``adapt=False`` this is a plain Kalman filter, identical to filterpy's ``KalmanFilter``
 (Joseph-form update) — the test oracle.
@@ -49,6 +53,8 @@ import numpy as np
 from perception.trajectory import DEFAULT_DT
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
+#: The ways to estimate R (see :class:`AKFConfig`).
+R_METHODS: tuple[str, ...] = ("innovation", "residual", "lag")
 
 
 @dataclass(frozen=True)
@@ -68,12 +74,17 @@ class AKFConfig:
     r_init: float = 1e-2
     adapt: bool = True
     diagonal: bool = True
-    #: "innovation": R = mean(e eᵀ - H P⁻ Hᵀ) over the window; "residual": Eq. 12 as printed
-    r_method: str = "innovation"
+    #: "innovation": R = mean(e eᵀ - H P⁻ Hᵀ) over the window; "residual": Eq. 12 as printed;
+    #: "lag": R = mean((1 - K) e_j² - e_{j+1} e_j) per axis, from consecutive innovations
+    r_method: str = "lag"
 
     def __post_init__(self) -> None:
         if self.window_q < 1 or self.window_r < 1:
             raise ValueError("AKF windows must be at least 1")
+        if self.r_method not in R_METHODS:
+            raise ValueError(f"r_method must be one of {', '.join(R_METHODS)}")
+        if self.r_method == "lag" and not self.diagonal:
+            raise ValueError("r_method='lag' estimates per axis; it needs diagonal=True")
         if not self.dt > 0:
             raise ValueError("AKF dt must be positive")
 
@@ -128,6 +139,11 @@ class AdaptiveKalmanFilter:
         self._q_win = np.zeros((b, c.window_q, n, n))
         self._r_win = np.zeros((b, c.window_r, m, m))
         self._count = np.zeros(b, dtype=int)
+        if self.adapting and c.r_method == "lag" and (m != n or not np.allclose(self.H, np.eye(n))):
+            raise ValueError("r_method='lag' needs the state observed directly (H = I)")
+        # r_method="lag": the previous update's innovation and gain per axis, (B, m) each.
+        self._prev_innov = np.zeros((b, m))
+        self._prev_gain = np.zeros((b, m))
         self._since_update = np.zeros(b, dtype=int)
         self._rows = np.arange(b)
         self._eye_n = np.eye(n)
@@ -169,7 +185,7 @@ class AdaptiveKalmanFilter:
 
         m3 = mask[:, None, None]
         if self.adapting:
-            self._adapt(mask, x_post - x_prior, innov, z - x_post @ H.T, P_prior, P_post)
+            self._adapt(mask, x_post - x_prior, innov, z - x_post @ H.T, P_prior, P_post, K)
         self.x = np.where(mask[:, None], x_post, x_prior)
         self.P = np.where(m3, P_post, P_prior)
         self._since_update = np.where(mask, 0, self._since_update)
@@ -183,6 +199,7 @@ class AdaptiveKalmanFilter:
         resid: np.ndarray,
         P_prior: np.ndarray,
         P_post: np.ndarray,
+        K: np.ndarray,
     ) -> None:
         """Covariance matching: Eq. 11 for Q (per step), Eq. 12 for R, on rows in ``mask``."""
         c = self.config
@@ -193,6 +210,18 @@ class AdaptiveKalmanFilter:
         self._q_win[rows, count % c.window_q] = _outer(dx[mask]) / steps
         if c.r_method == "residual":
             self._r_win[rows, count % c.window_r] = _outer(resid[mask])
+        elif c.r_method == "lag":
+            e = innov[mask]
+            first = count == 0
+            e0, k0 = self._prev_innov[rows], self._prev_gain[rows]
+            # E[(1 - K_j) e_j² - e_{j+1} e_j] = R whatever Q is (see the module docstring).
+            sample = (1.0 - k0) * e0**2 - e * e0
+            # The first update has no predecessor: innovation matching once.
+            p_diag = np.diagonal(P_prior[rows], axis1=1, axis2=2)
+            sample = np.where(first[:, None], e**2 - p_diag, sample)
+            self._r_win[rows, count % c.window_r] = sample[:, :, None] * np.eye(self.m)
+            self._prev_innov[rows] = e
+            self._prev_gain[rows] = np.diagonal(K[rows], axis1=1, axis2=2)
         else:
             self._r_win[rows, count % c.window_r] = _outer(innov[mask]) - H @ P_prior[rows] @ H.T
         count = count + 1

@@ -98,8 +98,9 @@ class OdometrySystem(System):
     akf: AKFConfig = field(default_factory=AKFConfig)
     recordings: list[Recording] | None = None
     profile: MotionProfile = field(default_factory=MotionProfile)
-    #: score from this time (s); None: from the end of the standing-still initialisation
-    score_from: float | None = None
+    #: score from this time (s). 0: the whole execution as recorded (Sec. IV-D: recording
+    #: starts before the standing second); None: from the end of the standing second
+    score_from: float | None = 0.0
 
     def __post_init__(self) -> None:
         self.name = self.backend.kind

@@ -58,8 +58,9 @@ class SimSystem(System):
     robot: SimRobot | None = None
     #: executions filtered together; bounds memory at about 100 MB per chunk
     chunk: int = 1400
-    #: score from this time (s); None: from the end of the standing-still initialisation
-    score_from: float | None = None
+    #: score from this time (s). 0: the whole execution as recorded (Sec. IV-D: recording
+    #: starts before the standing second); None: from the end of the standing second
+    score_from: float | None = 0.0
 
     name = "sim"
     space = SIM_SPACE
@@ -85,8 +86,10 @@ class SimSystem(System):
         for start in range(0, len(flat), self.chunk):
             data = self.robot.simulate(flat[start : start + self.chunk], rng)
             trace = run_akf(data.obs, data.mask, self.akf)
-            start = self.robot.profile.stationary_s if self.score_from is None else self.score_from
-            parts.append(compute_metrics(data.t, trace, data.truth, start=start))
+            score_start = (
+                self.robot.profile.stationary_s if self.score_from is None else self.score_from
+            )
+            parts.append(compute_metrics(data.t, trace, data.truth, start=score_start))
             if progress is not None:
                 progress(min(start + self.chunk, len(flat)), len(flat))
         return ExecutionMetrics.stack(parts).reshape(len(thetas), executions)

@@ -91,7 +91,8 @@ def test_full_matrix_mode_stays_positive_definite() -> None:
     rng = np.random.default_rng(1)
     obs = rng.standard_normal((3, 300, 3)) * 0.1
     mask = rng.random((3, 300)) < 0.8
-    akf = AdaptiveKalmanFilter(AKFConfig(diagonal=False, q_ceiling_scale=None), batch=3)
+    cfg = AKFConfig(diagonal=False, q_ceiling_scale=None, r_method="innovation")
+    akf = AdaptiveKalmanFilter(cfg, batch=3)
     for k in range(300):
         akf.predict()
         akf.update(obs[:, k], mask[:, k])
@@ -126,3 +127,35 @@ def test_rejects_bad_configuration() -> None:
         AKFConfig(window_q=0)
     with pytest.raises(ValueError, match="live stream"):
         AdaptiveKalmanFilter(AKFConfig(), batch=2).step(np.zeros(3))
+
+
+def test_lag_estimate_recovers_a_sensor_far_better_than_the_process_noise() -> None:
+    # Truth: a random walk with small steps; sensor noise R far below the Q band (a_max·dt)².
+    # Innovation matching subtracts the large H P⁻ Hᵀ and sits at its floor; the lag estimate
+    # uses consecutive innovations and does not depend on Q.
+    rng = np.random.default_rng(0)
+    b, steps, r_true = 40, 2000, 4e-6
+    truth = np.cumsum(rng.normal(0.0, 1e-3, (b, steps, 3)), axis=1)
+    obs = truth + rng.normal(0.0, np.sqrt(r_true), truth.shape)
+    mask = np.ones((b, steps), dtype=bool)
+    estimates = {}
+    for method in ("lag", "innovation"):
+        akf = AdaptiveKalmanFilter(AKFConfig(r_method=method, window_r=200), batch=b)
+        r_seen = []
+        for k in range(steps):
+            akf.predict()
+            akf.update(obs[:, k], mask[:, k])
+            if k >= 500:
+                r_seen.append(np.diagonal(akf.R, axis1=1, axis2=2).mean())
+        estimates[method] = float(np.mean(r_seen))
+    assert estimates["lag"] == pytest.approx(r_true, rel=0.2)
+    assert estimates["innovation"] < 0.25 * r_true
+
+
+def test_r_method_is_checked() -> None:
+    with pytest.raises(ValueError, match="r_method"):
+        AKFConfig(r_method="bogus")
+    with pytest.raises(ValueError, match="diagonal"):
+        AKFConfig(r_method="lag", diagonal=False)
+    with pytest.raises(ValueError, match="H = I"):
+        AdaptiveKalmanFilter(AKFConfig(max_accel=(1.0, 1.0)), batch=1, H=np.ones((1, 2)))

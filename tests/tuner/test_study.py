@@ -34,11 +34,11 @@ def test_same_seed_same_study() -> None:
     np.testing.assert_array_equal(a.per_execution.ape, b.per_execution.ape)
 
 
-def test_initialisation_second_is_filtered_but_not_scored() -> None:
+def test_whole_execution_is_scored_by_default_and_the_standing_second_optionally_not() -> None:
     rng = np.random.default_rng(0)
     thetas = rng.uniform(-1, 1, (3, 6))
-    scored_all = SimSystem(model="DN", score_from=0.0).run(thetas, 2, np.random.default_rng(1))
-    motion = SimSystem(model="DN").run(thetas, 2, np.random.default_rng(1))
-    # 200 standing-still observations (1 s at 200 Hz) are not counted; the rest are the same.
+    scored_all = SimSystem(model="DN").run(thetas, 2, np.random.default_rng(1))
+    motion = SimSystem(model="DN", score_from=None).run(thetas, 2, np.random.default_rng(1))
+    # 200 standing-still observations (1 s at 200 Hz) are left out; the rest are the same.
     np.testing.assert_array_equal(scored_all.n_obs - motion.n_obs, 200)
     assert np.all(motion.aol < scored_all.aol)  # the standing-still observations are the best
