@@ -26,6 +26,14 @@ Choices the paper leaves open, and why (also in docs/METHOD.md):
   default Q is also capped at the same value (``q_ceiling_scale = 1``), so it is held at the
   bound: with Q free above the floor, innovation matching trades Q against R and runs away
   (``benchmarks/bench_akf_choices.py``).
+* **R from consecutive innovations** (``r_method="lag"``, default). With Q at the acceleration
+  bound and a good sensor, R is far below ``H P⁻ Hᵀ``; innovation matching (``R = mean(e eᵀ -
+  H P⁻ Hᵀ)``, ``"innovation"``) then sits at its floor and Eq. 12 as printed (``"residual"``)
+  has a neutral fixed point, so the filter claims to be better than it is exactly where the
+  good parameters are. With ``e_j`` the innovation and ``K_j`` the (diagonal) gain of update j,
+  ``E[(1 - K_j) e_j² - e_{j+1} e_j] = R - E[Δv_j ε_j]`` whatever Q is (Mehra 1970): the error
+  carried into update j+1 is ``(1 - K_j) ε_j - K_j n_j + Δv_j``. The bias term vanishes for a
+  random-walk truth. Needs ``H = I`` and diagonal estimates.
 * **R floor.** ``r_floor`` (default 1e-10 per axis) keeps R positive definite when residuals
   vanish; it is far below any sensor's noise.
 * **Diagonal or full.** By default only the diagonals of the window estimates are used: the
