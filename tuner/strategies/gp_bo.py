@@ -77,7 +77,8 @@ log10 shifted sphere           30      -0.86       -1.61   -1.60
 =============================  ======  ==========  ======  ========
 
 On the simulator (benchmarks/bench_tuning.py, 5 seeds, APE, 30 trials) the median ‖θ‖ of the
-chosen trial went from 0.76 (old, DNRC) to 0.13-0.18 (new, DN/DNR/DNRC); the optimum is 0.
+chosen trial went from 0.76 (old, DNRC) to 0.13-0.18 (new, DN/DNR/DNRC), and to 0.16-0.19 with
+the final filter (lag R estimate); the optimum is 0.
 
 Differences from a long-lived ``skopt.Optimizer``:
 
