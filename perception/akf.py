@@ -209,7 +209,7 @@ class AdaptiveKalmanFilter:
         P_post: np.ndarray,
         K: np.ndarray,
     ) -> None:
-        """Covariance matching: Eq. 11 for Q (per step), Eq. 12 for R, on rows in ``mask``."""
+        """Covariance matching on rows in ``mask``: Eq. 11 for Q (per step), R by ``r_method``."""
         c = self.config
         rows = self._rows[mask]
         H = self.H

@@ -24,7 +24,7 @@ from perception.mocap import body_velocity_from_poses
 from perception.params import ParamSpace
 from perception.recording import Recording
 from perception.trajectory import MotionProfile
-from tuner.systems import Progress, System
+from tuner.systems import Progress, System, score_start
 
 
 class OdometryBackend(Protocol):
@@ -129,14 +129,10 @@ class OdometrySystem(System):
             raise ValueError("executions must be at least 1")
         recs = self.ensure_recordings(executions, rng)
         parts = []
+        start = score_start(self.score_from, self.profile)
         for k, theta in enumerate(thetas):
             params = self.space.to_physical(theta)
-            parts.append(
-                evaluate_recordings(
-                    self.backend, recs, params, self.akf,
-                    start=self.profile.stationary_s if self.score_from is None else self.score_from,
-                )
-            )
+            parts.append(evaluate_recordings(self.backend, recs, params, self.akf, start=start))
             if progress is not None:
                 progress((k + 1) * executions, len(thetas) * executions)
         return ExecutionMetrics.stack(parts).reshape(len(thetas), executions)

@@ -17,6 +17,7 @@ from perception.akf import AKFConfig, run_akf
 from perception.metrics import ExecutionMetrics, compute_metrics
 from perception.params import SIM_SPACE, ParamSpace
 from perception.sim import SensorModel, SimRobot
+from perception.trajectory import MotionProfile
 
 #: ``progress(executions_done, executions_total)``
 Progress = Callable[[int, int], None]
@@ -47,6 +48,12 @@ class System(ABC):
     @property
     def label(self) -> str:
         return f"{self.name}/{self.context}"
+
+
+def score_start(score_from: float | None, profile: MotionProfile) -> float:
+    """Time (s) from which an execution is scored: ``score_from``, or with None the end of the
+    profile's standing-still second."""
+    return profile.stationary_s if score_from is None else score_from
 
 
 @dataclass
@@ -83,13 +90,11 @@ class SimSystem(System):
             raise ValueError("executions must be at least 1")
         flat = np.repeat(thetas, executions, axis=0)
         parts = []
+        start_s = score_start(self.score_from, self.robot.profile)
         for start in range(0, len(flat), self.chunk):
             data = self.robot.simulate(flat[start : start + self.chunk], rng)
             trace = run_akf(data.obs, data.mask, self.akf)
-            score_start = (
-                self.robot.profile.stationary_s if self.score_from is None else self.score_from
-            )
-            parts.append(compute_metrics(data.t, trace, data.truth, start=score_start))
+            parts.append(compute_metrics(data.t, trace, data.truth, start=start_s))
             if progress is not None:
                 progress(min(start + self.chunk, len(flat)), len(flat))
         return ExecutionMetrics.stack(parts).reshape(len(thetas), executions)
