@@ -20,18 +20,27 @@ is validated with the same 50 executions (same seed, so common random numbers), 
 method is reported as a ratio to it. For the plot, the best-so-far θ of every campaign is
 validated at a few checkpoints with 20 executions.
 
+Common random numbers (``--streams common``, the default): trial i of every method of one
+seed runs on the same 10 executions (the same true motions and standardised sensor noise; the
+simulator's draws do not depend on θ), so the methods of a seed differ only by where their
+objective sent them, not by which executions each happened to draw. Within a campaign every
+trial still gets fresh executions. ``--streams independent`` gives every trial of every
+campaign its own draws (the benchmark before 2026-12-14): at 5 seeds the ratio of two methods'
+medians then moved by ±20 % from one execution stream to the next.
+
 Speed without cutting corners: all campaigns of one model advance in lockstep
 (``tuner.tuning.run_campaigns``), so each round is one vectorised ``SimSystem.run`` over every
 θ asked in it; random asks its 30 points at once and paper its 100 global, then its 30 local
 points (asking the local points before the global ones are told would centre them on the box
-centre, which here is the optimum). Every trial still gets its own fresh executions.
+centre, which here is the optimum).
 
 Outputs in ``--out`` (default ``out/bench_tuning``): ``results.json`` (every campaign's
 history, choice, validation and checkpoints), ``table.md`` (also printed: median and
 interquartile range of the validation SSE per model and method, median ratio to θ = 0, and the
 issue's floors) and ``best_so_far.png``. Progress goes to stderr.
 
-Run: ``.venv/bin/python benchmarks/bench_tuning.py [--quick] [--out DIR]``
+Run: ``.venv/bin/python benchmarks/bench_tuning.py [--quick] [--out DIR] [--models DNRC]
+[--base-seed B] [--streams common|independent]``
 (``--quick``: 2 seeds instead of 5, same protocol otherwise).
 """
 
@@ -88,7 +97,8 @@ def log(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
 
 
-def bench_model(model: str, seeds: list[int], base_seed: int) -> dict[str, Any]:
+def bench_model(model: str, seeds: list[int], base_seed: int,
+                streams: str = "common") -> dict[str, Any]:
     """Run every method × seed on one sensor model; returns the raw results of the model."""
     system = SimSystem(model=SensorModel.parse(model))
     m_index = MODELS.index(model) if model in MODELS else len(MODELS)
@@ -105,8 +115,14 @@ def bench_model(model: str, seeds: list[int], base_seed: int) -> dict[str, Any]:
                 f"{time.perf_counter() - t0:.0f} s")
 
     rng = np.random.default_rng(np.random.SeedSequence([base_seed, m_index, 1]))
+
+    def trial_rng(j: int, i: int) -> np.random.Generator:
+        # Common random numbers: trial i of every method of one seed runs the same executions.
+        return np.random.default_rng(np.random.SeedSequence([base_seed, m_index, 1, runs[j][1], i]))
+
     run_campaigns(system, [c for _, _, c in runs], EXECUTIONS, rng,
-                  batch=[m.batch for m, _, _ in runs], progress=progress)
+                  batch=[m.batch for m, _, _ in runs], progress=progress,
+                  trial_rng=trial_rng if streams == "common" else None)
     tune_s = time.perf_counter() - t0
 
     # Validation: the same 50 executions (seed) for θ = 0 and for every method's choice.
@@ -314,18 +330,22 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--models", default=",".join(MODELS), help="comma-separated")
     parser.add_argument("--seeds", type=int, default=None, help="number of seeds (0..n-1)")
     parser.add_argument("--base-seed", type=int, default=0, help="seeds the executions")
+    parser.add_argument("--streams", choices=("common", "independent"), default="common",
+                        help="common: trial i of every method of a seed runs the same "
+                        "executions (default); independent: every trial draws its own")
     args = parser.parse_args(argv)
     n_seeds = args.seeds if args.seeds is not None else (2 if args.quick else 5)
     seeds = list(range(n_seeds))
     models = [SensorModel.parse(m).value for m in args.models.split(",") if m.strip()]
     start = time.perf_counter()
-    raw = [bench_model(m, seeds, args.base_seed) for m in models]
+    raw = [bench_model(m, seeds, args.base_seed, args.streams) for m in models]
     seconds = time.perf_counter() - start
     summary = summarise(raw)
     checks = floors(summary)
     intro = introspection(raw)
     args.out.mkdir(parents=True, exist_ok=True)
     payload = {"seeds": seeds, "models": models, "executions": EXECUTIONS,
+               "streams": args.streams, "base_seed": args.base_seed,
                "validate_executions": VALIDATE_EXECUTIONS,
                "checkpoint_executions": CHECKPOINT_EXECUTIONS,
                "methods": [m.__dict__ for m in METHODS], "seconds": seconds,

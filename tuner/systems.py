@@ -8,7 +8,7 @@ deterministic given the ``rng`` they are handed, and must accept any θ in [-1, 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -16,7 +16,7 @@ import numpy as np
 from perception.akf import AKFConfig, run_akf
 from perception.metrics import ExecutionMetrics, compute_metrics
 from perception.params import SIM_SPACE, ParamSpace
-from perception.sim import SensorModel, SimRobot
+from perception.sim import SensorData, SensorModel, SimRobot
 from perception.trajectory import MotionProfile
 
 #: ``progress(executions_done, executions_total)``
@@ -82,21 +82,49 @@ class SimSystem(System):
         self,
         thetas: np.ndarray,
         executions: int,
-        rng: np.random.Generator,
+        rng: np.random.Generator | Sequence[np.random.Generator],
         progress: Progress | None = None,
     ) -> ExecutionMetrics:
+        """As :meth:`System.run`; ``rng`` may also be one generator per row of ``thetas``.
+
+        Per-row generators give *common random numbers*: the simulator's draws do not depend
+        on θ, so two rows whose generators start in the same state get the same true motions
+        and the same standardised sensor noise, and differ only by what θ does with them.
+        A benchmark that compares objectives uses this to compare them on equal executions.
+        """
         thetas = np.atleast_2d(np.asarray(thetas, dtype=float))
         if executions < 1:
             raise ValueError("executions must be at least 1")
         flat = np.repeat(thetas, executions, axis=0)
+        if isinstance(rng, np.random.Generator):
+            def simulate(lo: int, hi: int) -> SensorData:
+                return self.robot.simulate(flat[lo:hi], rng)
+        else:
+            rngs = list(rng)
+            if len(rngs) != len(thetas):
+                raise ValueError(f"got {len(rngs)} generators for {len(thetas)} parameter sets")
+
+            def simulate(lo: int, hi: int) -> SensorData:
+                # chunks hold whole rows of executions (see ``step`` below)
+                rows = range(lo // executions, hi // executions)
+                parts = [self.robot.simulate(thetas[[r] * executions], rngs[r]) for r in rows]
+                return SensorData(
+                    t=parts[0].t,
+                    obs=np.concatenate([d.obs for d in parts]),
+                    mask=np.concatenate([d.mask for d in parts]),
+                    truth=np.concatenate([d.truth for d in parts]),  # type: ignore[misc]
+                )
+
+        step = self.chunk if isinstance(rng, np.random.Generator) else max(
+            executions, self.chunk // executions * executions)
         parts = []
         start_s = score_start(self.score_from, self.robot.profile)
-        for start in range(0, len(flat), self.chunk):
-            data = self.robot.simulate(flat[start : start + self.chunk], rng)
+        for start in range(0, len(flat), step):
+            data = simulate(start, min(start + step, len(flat)))
             trace = run_akf(data.obs, data.mask, self.akf)
             parts.append(compute_metrics(data.t, trace, data.truth, start=start_s))
             if progress is not None:
-                progress(min(start + self.chunk, len(flat)), len(flat))
+                progress(min(start + step, len(flat)), len(flat))
         return ExecutionMetrics.stack(parts).reshape(len(thetas), executions)
 
 

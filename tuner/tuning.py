@@ -88,6 +88,7 @@ def run_campaigns(
     rng: np.random.Generator,
     batch: int | Sequence[int] = 1,
     progress: Callable[[int, int], None] | None = None,
+    trial_rng: Callable[[int, int], np.random.Generator] | None = None,
 ) -> None:
     """Advance several campaigns on one system in lockstep until every one is done.
 
@@ -97,6 +98,12 @@ def run_campaigns(
     trial still gets its own fresh executions, so a campaign sees exactly what it would see
     alone, only with other random draws. Campaigns are modified in place.
     ``progress(trials_done, trials_total)`` is called after each round.
+
+    ``trial_rng(c, i)``, if given, is the generator of trial ``i`` of campaign ``campaigns[c]``
+    (``rng`` is then unused) and the system must accept one generator per θ
+    (:class:`~tuner.systems.SimSystem` does). Campaigns handed equal generators for equal ``i``
+    run their i-th trials on the same executions (common random numbers), so that a
+    comparison of objectives or strategies is not decided by which executions each drew.
     """
     _check_executions(executions)
     batches = [batch] * len(campaigns) if isinstance(batch, int) else list(batch)
@@ -111,14 +118,20 @@ def run_campaigns(
                              f"{system.space.dim}")
     total = sum(c.budget for c in campaigns)
     while True:
-        asked = [(c, c.ask(b)) for c, b in zip(campaigns, batches, strict=True) if not c.done]
-        asked = [(c, thetas) for c, thetas in asked if thetas]
+        asked = [(j, c, len(c.records), c.ask(b))
+                 for j, (c, b) in enumerate(zip(campaigns, batches, strict=True)) if not c.done]
+        asked = [a for a in asked if a[3]]
         if not asked:
             break
-        flat = np.array([theta for _, thetas in asked for theta in thetas])
-        metrics = system.run(flat, executions, rng)
+        flat = np.array([theta for *_, thetas in asked for theta in thetas])
+        if trial_rng is None:
+            metrics = system.run(flat, executions, rng)
+        else:
+            streams = [trial_rng(j, first + i)
+                       for j, _, first, thetas in asked for i in range(len(thetas))]
+            metrics = system.run(flat, executions, streams)  # type: ignore[arg-type]
         k = 0
-        for c, thetas in asked:
+        for _, c, _, thetas in asked:
             for theta in thetas:
                 c.tell(trial_record(theta, metrics.trial(k)))
                 k += 1

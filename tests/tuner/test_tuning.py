@@ -165,3 +165,20 @@ def test_bad_arguments_are_clear(system: SimSystem) -> None:
         run_campaign(system, "ape", "nope", budget=2)
     with pytest.raises(ValueError, match="executions must be an integer >= 1"):
         run_campaign(system, "ape", "random", budget=2, executions=0)
+
+
+def test_trial_rng_runs_equal_trials_on_equal_executions(system: SimSystem) -> None:
+    # random proposes the same θ for a seed whatever the values, so with common random
+    # numbers the i-th trials of an APE and an SSE campaign are the very same executions.
+    def campaigns() -> list[Campaign]:
+        return [Campaign("ape", "random", 3, 4), Campaign("sse", "random", 3, 4)]
+
+    common = campaigns()
+    run_campaigns(system, common, EXECUTIONS, np.random.default_rng(0),
+                  trial_rng=lambda c, i: np.random.default_rng([7, i]))
+    for a, b in zip(*(c.records for c in common), strict=True):
+        np.testing.assert_array_equal(a.theta, b.theta)
+        assert a.metrics == b.metrics
+    fresh = campaigns()
+    run_campaigns(system, fresh, EXECUTIONS, np.random.default_rng(0))
+    assert all(a.metrics != b.metrics for a, b in zip(*(c.records for c in fresh), strict=True))
