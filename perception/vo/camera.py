@@ -24,11 +24,23 @@ Image formation, per frame at time ``t_k`` (the end of the exposure):
   the image moves less than 0.1 px during the exposure a single warp is used. Either way the
   image's effective time is ``t_k - exposure / 2``, the same for every frame, so frame-to-frame
   displacements are unbiased;
+* camera shake: the paper's robot rolls on mecanum wheels, whose rollers shake the camera
+  harder the faster the wheels turn. Each exposure adds a random streak (2-D Gaussian, std
+  ``shake_px_per_mps`` = 3 px per m/s of wheel speed ``|v| + 0.3 m × |ω|``, i.e. 1.5 px at
+  0.5 m/s, 0.9 px at 1 rad/s; about a 0.7° tilt vibration at 100 Hz seen through a 1 ms
+  exposure), centred on the pose so that it blurs without displacing, sampled with up to 8
+  sub-frames. Unlike the motion blur, which is the same in consecutive frames at constant
+  speed, the shake differs from frame to frame, so it breaks LK's brightness constancy only
+  while the robot moves: on carpet (``python benchmarks/bench_vo_lk_error.py``: 10×10 grid,
+  21 px window, 3 levels) the median LK error is 1.6 standing, 4.0 driving and 2.3 turning
+  (1.6 / 1.6 / 2.0 without shake), so strict ``lk_max_error`` settings cut out while moving
+  and pass while standing — the phenomenon the paper blames for AOL's failure on the real
+  robot (Sec. V-B). On smooth concrete the same shake changes the error little (1.6 / 1.7 / 1.6);
 * lighting fixed to the robot (the paper's "high-intensity lighting under the robot"): the
   image darkens towards the corners (vignetting, 25 % at the corners), and on a glossy floor
   (``FloorMap.gloss``) the two lights beside the lens show as broad specular highlights. Both
   stay put in the image while the floor moves under them, so they break LK's brightness
-  constancy in proportion to the motion: LK errors grow with speed, not when standing still;
+  constancy in proportion to the motion (slightly: see the shake above for what dominates);
 * brightness: gain ``1 + drift + flicker + jitter`` — a slow drift (±3 % over seconds), 100 Hz
   light flicker sampled at 200 frames/s (alternating ±0.5 % between frames) and 0.3 % jitter;
 * pixel noise: additive Gaussian, σ = 2 grey levels (drawn from a per-recording bank of noise
@@ -73,6 +85,8 @@ class CameraModel:
     vignetting: float = 0.25  # relative brightness lost at the image corners
     highlight_sigma_px: float = 30.0  # size of each light's specular highlight (Gaussian σ, px)
     highlight_offset: float = 0.3  # the lights' highlights sit at u = c ± this × width, v = c
+    shake_px_per_mps: float = 3.0  # shake streak std per exposure (px) per m/s of wheel speed
+    shake_lever_m: float = 0.3  # mecanum wheel speed = |v| + this × |ω| (m/s)
 
     @property
     def centre(self) -> float:
@@ -118,8 +132,8 @@ class CameraModel:
         offsets = rng.integers(0, pad + 1, size=(n, 2))
         img = _through_optics(floor, self.psf_sigma_px)
         illum, spec = self._lighting(floor.gloss)
-        # The mean of n sub-frames times the illumination, for n = 1 and n = blur_subframes.
-        shade = {n: illum / n for n in {1, max(self.blur_subframes, 1)}}
+        # The mean of n sub-frames times the illumination, cached per n.
+        shade: dict[int, np.ndarray] = {}
         dsize = (size, size)
         flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
         border = cv2.BORDER_REFLECT_101
@@ -133,17 +147,36 @@ class CameraModel:
             np.hypot(*(pose[:, :2] - prev_pose[:, :2]).T) / self.scale_m_per_px
             + np.abs(pose[:, 2] - prev_pose[:, 2]) * half_diag
         ) * (self.exposure_s * self.fps)
+        # Camera shake (mecanum rollers): a random streak per exposure, centred on the pose so
+        # that it blurs without displacing, with a length that grows with the wheel speed.
+        dts = np.maximum(t - prev_t, 1e-9)
+        wheel = (np.hypot(*(pose[:, :2] - prev_pose[:, :2]).T)
+                 + self.shake_lever_m * np.abs(pose[:, 2] - prev_pose[:, 2])) / dts
+        streak = np.zeros((n, 2))
+        if self.shake_px_per_mps > 0:  # no draw without shake: older recordings stay the same
+            streak = (self.shake_px_per_mps * wheel)[:, None] * rng.standard_normal((n, 2))
+        streak_len = np.hypot(*streak.T)
         acc = np.empty(dsize, np.float32)
         for k in range(n):
-            if moved[k] < 0.1 or self.blur_subframes <= 1:
-                alphas = [1.0 - 0.5 * (1.0 - frac_sub[k])]
+            if max(moved[k], streak_len[k]) < 0.1 or self.blur_subframes <= 1:
+                alphas = np.array([1.0 - 0.5 * (1.0 - frac_sub[k])])
             else:
-                alphas = np.linspace(frac_sub[k], 1.0, self.blur_subframes)
+                # enough sub-frames that neighbours are at most ~1 px apart
+                subs = max(self.blur_subframes, min(8, int(np.ceil(streak_len[k])) + 1))
+                alphas = np.linspace(frac_sub[k], 1.0, subs)
+            offsets_px = (np.linspace(-0.5, 0.5, len(alphas)) if len(alphas) > 1
+                          else np.zeros(1))[:, None] * streak[k]
             acc.fill(0.0)
-            for a in alphas:
+            for a, off in zip(alphas, offsets_px, strict=True):
                 p = prev_pose[k] + a * (pose[k] - prev_pose[k])
-                acc += cv2.warpAffine(img, self.image_to_map(floor, p), dsize, flags=flags,
-                                      borderMode=border)
+                m = self.image_to_map(floor, p)
+                if off.any():
+                    # an image-plane shift of ``off`` px: map pixel of image (u, v) - off
+                    m = m.copy()
+                    m[:, 2] -= m[:, :2] @ off
+                acc += cv2.warpAffine(img, m, dsize, flags=flags, borderMode=border)
+            if len(alphas) not in shade:
+                shade[len(alphas)] = illum / len(alphas)
             cv2.multiply(acc, shade[len(alphas)], dst=acc)
             if spec is not None:
                 cv2.add(acc, spec, dst=acc)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import cv2
 import numpy as np
 import pytest
@@ -91,3 +93,31 @@ def test_meta_documents_the_scale() -> None:
     assert meta["fps"] == 200.0 and meta["image_size"] == 400
     assert pytest.approx(0.2) == IMAGE_SIZE * SCALE_M_PER_PX
     assert MotionProfile().time_grid(1.0 / FPS).size == 1229
+
+
+def test_camera_shake_raises_lk_error_only_while_moving() -> None:
+    # 0.5 m/s forward (5 px per frame) against standing still, on carpet, with and without the
+    # shake: LK's residual grows with the shake while moving and not at all while standing.
+    floor = floor_map("carpet")
+    t = np.arange(12) / FPS
+    still = np.tile([0.3, 0.0, 0.0], (12, 1))
+    moving = still.copy()
+    moving[:, 1] += 0.5 * t
+
+    def median_lk_error(cam: CameraModel, pose: np.ndarray) -> float:
+        frames = cam.render(floor, t, pose, np.random.default_rng(3))
+        g = np.linspace(60, IMAGE_SIZE - 60, 6)
+        pts = np.array([[x, y] for x in g for y in g], np.float32)[:, None]
+        errs = []
+        for a, b in itertools.pairwise(frames):
+            _, status, err = cv2.calcOpticalFlowPyrLK(a, b, pts, None, winSize=(21, 21),
+                                                      maxLevel=3)
+            errs.append(np.median(err[status.ravel() == 1]))
+        return float(np.median(errs))
+
+    shaky, steady = CameraModel(), CameraModel(shake_px_per_mps=0.0)
+    assert shaky.shake_px_per_mps > 0
+    standing = median_lk_error(shaky, still)
+    assert standing == pytest.approx(median_lk_error(steady, still), 0.05)
+    assert median_lk_error(shaky, moving) > 1.3 * median_lk_error(steady, moving)
+    assert median_lk_error(shaky, moving) > 1.3 * standing
