@@ -17,15 +17,22 @@ from perception.akf import AKFConfig
 from tuner.sweep import RADII, radial_sweep
 from tuner.systems import SimSystem
 
+#: Q held at the bound (floor = cap) and no gap rule, unless a configuration says otherwise
+_OLD = {"q_floor_scale": 1.0, "gap_steps": None}
+
 CONFIGS: dict[str, AKFConfig] = {
     "eq12_free_q_small_floor": AKFConfig(
-        r_method="residual", q_floor_scale=0.01, q_ceiling_scale=None
+        r_method="residual", q_floor_scale=0.01, q_ceiling_scale=None, gap_steps=None
     ),
-    "innovation_free_q": AKFConfig(r_method="innovation", q_ceiling_scale=None),
-    "innovation_q_band_0.5_1": AKFConfig(r_method="innovation", q_floor_scale=0.5),
-    "innovation_q_band": AKFConfig(r_method="innovation"),
-    "lag_free_q": AKFConfig(r_method="lag", q_ceiling_scale=None),
-    "chosen_lag_q_band": AKFConfig(),
+    "innovation_free_q": AKFConfig(r_method="innovation", q_ceiling_scale=None, **_OLD),
+    "innovation_q_band_0.5_1": AKFConfig(r_method="innovation", q_floor_scale=0.5,
+                                         gap_steps=None),
+    "innovation_q_band": AKFConfig(r_method="innovation", **_OLD),
+    "lag_free_q": AKFConfig(r_method="lag", q_ceiling_scale=None, **_OLD),
+    "lag_q_at_bound": AKFConfig(r_method="lag", **_OLD),
+    "lag_q_band_0.3_1_no_gap_rule": AKFConfig(r_method="lag", q_floor_scale=0.3,
+                                              gap_steps=None),
+    "chosen_lag_q_band_0.3_1_gap_rule": AKFConfig(),
 }
 
 

@@ -17,15 +17,26 @@ Choices the paper leaves open, and why (also in docs/METHOD.md):
   after ``k`` silent steps accounts for ``k`` steps of process noise, so each outer product is
   divided by ``k`` before it enters the window. Otherwise a 20 Hz sensor would inflate Q tenfold
   against a 200 Hz one and APE would punish slow sensors twice.
-* **Q floor.** Covariance matching is self-consistent at *any* gain: if Q shrinks, corrections
-  shrink and Q shrinks further. With a near-perfect sensor (R0 = 1e-6 at θ = 0) Q collapses, the
-  gain collapses, and the filter lags every change of speed: SSE would be worst where APE is
-  best, and a tuner would walk straight there. Q is floored per axis at ``(q_floor_scale *
-  max_accel * dt)²``: the velocity change of the robot's largest acceleration over one step,
-  which the filter must always be able to follow. This is physical, not a tuning knob. By
-  default Q is also capped at the same value (``q_ceiling_scale = 1``), so it is held at the
-  bound: with Q free above the floor, innovation matching trades Q against R and runs away
-  (``benchmarks/bench_akf_choices.py``).
+* **Q floor, cap and gaps.** Covariance matching is self-consistent at *any* gain: if Q
+  shrinks, corrections shrink and Q shrinks further. With a near-perfect sensor (R0 = 1e-6 at
+  θ = 0) Q collapses, the gain collapses, and the filter lags every change of speed: SSE would
+  be worst where APE is best, and a tuner would walk straight there. So Q (Eq. 11) adapts
+  per axis only between a floor ``(q_floor_scale * max_accel * dt)²`` and a cap
+  ``(q_ceiling_scale * max_accel * dt)²``, the velocity change of the robot's largest
+  acceleration over one step. Defaults: cap at the full bound (with Q free above it,
+  innovation matching traded Q against R and ran away, ``benchmarks/bench_akf_choices.py``),
+  floor at 0.3 of it (Q down to 9 % of the bound): low enough that the filter trusts a
+  precise sensor while the robot is calm — standing still, cruising — high enough that the
+  gain never collapses (on the simulator SSE at θ = 0 is 2.7e-6 and falls with r at every
+  radius, lower than with Q held at the bound, 7.8e-5 against 1.6e-4 at r = 0.05). Through a
+  gap (``gap_steps`` = 1: from the second filter step without an observation on) the
+  prediction uses the cap instead of the adapted Q: a Q learnt while the sensor watched a calm
+  robot says nothing about what the robot does unseen, and APE's view of cut-out (Sec. V-A)
+  depends on the covariance growing at the physical rate. Holding Q at the bound
+  (``q_floor_scale = 1``, the default until 2026-12-14) also caps every observation's
+  likelihood at what the bound allows, so a VO that only reports while standing could not
+  score better than one that reports throughout; the paper's account of AOL on the robot
+  (Sec. V-B) needs Q to fall while the robot stands.
 * **R from consecutive innovations** (``r_method="lag"``, default). With Q at the acceleration
   bound and a good sensor, R is far below ``H P⁻ Hᵀ``; innovation matching (``R = mean(e eᵀ -
   H P⁻ Hᵀ)``, ``"innovation"``) then sits at its floor and Eq. 12 as printed (``"residual"``)
@@ -74,7 +85,7 @@ class AKFConfig:
     window_r: int = 20
     #: per-axis largest acceleration (state units / s²), sets the Q floor
     max_accel: tuple[float, ...] = (2.0, 2.0, 4.0)
-    q_floor_scale: float = 1.0
+    q_floor_scale: float = 0.3
     #: Q is also capped at ``(q_ceiling_scale * max_accel * dt)²`` (None: no cap)
     q_ceiling_scale: float | None = 1.0
     r_floor: float = 1e-10
@@ -85,6 +96,9 @@ class AKFConfig:
     #: "innovation": R = mean(e eᵀ - H P⁻ Hᵀ) over the window; "residual": Eq. 12 as printed;
     #: "lag": R = mean((1 - K) e_j² - e_{j+1} e_j) per axis, from consecutive innovations
     r_method: str = "lag"
+    #: after this many filter steps without an observation, predict with the Q cap (the
+    #: acceleration bound) instead of the adapted Q; None: always the adapted Q
+    gap_steps: int | None = 1
 
     def __post_init__(self) -> None:
         if self.window_q < 1 or self.window_r < 1:
@@ -95,6 +109,8 @@ class AKFConfig:
             raise ValueError("r_method='lag' estimates per axis; it needs diagonal=True")
         if not self.dt > 0:
             raise ValueError("AKF dt must be positive")
+        if self.gap_steps is not None and self.gap_steps < 1:
+            raise ValueError("gap_steps must be at least 1 (or None)")
 
     @property
     def q_floor(self) -> np.ndarray:
@@ -142,6 +158,9 @@ class AdaptiveKalmanFilter:
         self.R = _batched(self.R0, (b, m, m), c.r_init * np.eye(m))
         self._q_floor = c.q_floor if len(c.max_accel) == n else np.zeros(n)
         self._q_ceil = c.q_ceiling if len(c.max_accel) == n else np.full(n, np.inf)
+        # Q through gaps: the acceleration bound (the cap, or the floor if uncapped)
+        bound = c.q_ceiling if c.q_ceiling_scale is not None else c.q_floor
+        self._q_gap = np.diag(bound) if len(c.max_accel) == n else np.zeros((n, n))
         # Sliding windows (Eqs. 11-12). Until a window is full its estimate is the mean of the
         # samples it has, so a pessimistic initial R is forgotten after the first update.
         self._q_win = np.zeros((b, c.window_q, n, n))
@@ -164,7 +183,13 @@ class AdaptiveKalmanFilter:
         """One filter-clock step: ``x⁻ = F x``, ``P⁻ = F P Fᵀ + Q``."""
         F = self.F
         self.x = self.x @ F.T
-        self.P = F @ self.P @ F.T + self.Q
+        Q = self.Q
+        gap = self.config.gap_steps
+        if gap is not None and self.adapting:
+            silent = self._since_update >= gap
+            if silent.any():
+                Q = np.where(silent[:, None, None], self._q_gap, Q)
+        self.P = F @ self.P @ F.T + Q
         self._since_update += 1
 
     def update(self, z: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:

@@ -71,9 +71,35 @@ def test_covariance_grows_monotonically_without_observations() -> None:
     trace = run_akf(obs, mask)
     gap = trace.p_trace[0, 100:]
     assert np.all(np.diff(gap) > 0)
-    # Linear growth by tr(Q) per step: the prediction of a constant-velocity model.
-    q = AKFConfig().q_floor.sum()
+    # Linear growth by tr(Q) per step, the prediction of a constant-velocity model, with Q at
+    # the acceleration bound once the filter has missed an observation (gap_steps = 1).
+    q = AKFConfig().q_ceiling.sum()
     np.testing.assert_allclose(np.diff(gap), q, rtol=1e-9)
+
+
+def test_q_adapts_down_to_its_floor_when_calm_and_reverts_to_the_bound_in_gaps() -> None:
+    cfg = AKFConfig()
+    assert np.all(cfg.q_floor < cfg.q_ceiling)
+    akf = AdaptiveKalmanFilter(cfg, batch=1)
+    akf.Q[:] = np.diag(cfg.q_ceiling)
+    for _ in range(200):  # standing still, perfect observations: corrections vanish
+        akf.step(np.zeros(3))
+    np.testing.assert_allclose(np.diagonal(akf.Q[0]), cfg.q_floor, rtol=1e-12)
+    p0 = np.trace(akf.P[0])
+    akf.step(None)  # the first silent step still predicts with the adapted Q
+    p1 = np.trace(akf.P[0])
+    akf.step(None)  # from then on the sensor is missing: the acceleration bound
+    p2 = np.trace(akf.P[0])
+    assert p1 - p0 == pytest.approx(cfg.q_floor.sum(), rel=1e-9)
+    assert p2 - p1 == pytest.approx(cfg.q_ceiling.sum(), rel=1e-9)
+    # without the gap rule Q stays adapted through the gap
+    still = AdaptiveKalmanFilter(AKFConfig(gap_steps=None), batch=1)
+    for _ in range(200):
+        still.step(np.zeros(3))
+    before = np.trace(still.P[0])
+    still.step(None)
+    still.step(None)
+    assert np.trace(still.P[0]) - before == pytest.approx(2 * cfg.q_floor.sum(), rel=1e-9)
 
 
 def test_covariances_stay_positive_definite_with_perfect_observations() -> None:
