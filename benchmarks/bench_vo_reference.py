@@ -2,11 +2,13 @@
 
     python benchmarks/bench_vo_reference.py carpet|concrete
 
-Records 3 VO executions (seed 0), keeps the exact true body velocity the renderer followed, and
-for 40 uniform θ (seed 0) computes each trial's mean SSE twice — against differentiated motion
-capture (as the product does) and against the exact velocity on the filter clock — then
-Kendall τ-b of APE, SOL and AOL against both. Trials with an execution without observations
-are left out. Prints one line per trial and the two τ triples. About 8 minutes per context.
+Draws the 40 θ and records the 3 executions exactly as ``apetune study --system vo --context C
+--trials 40 --local-trials 0 --executions 3`` does with seed 0 (so the motion-capture τ equals
+the study's), keeps the exact true body velocity the renderer followed, and computes each
+trial's mean SSE twice — against differentiated motion capture (as the product does) and
+against the exact velocity on the filter clock — then Kendall τ-b of APE, SOL and AOL against
+both. Trials with an execution without observations are left out. Prints one line per trial
+and the two τ triples. About 6 minutes per context.
 """
 
 from __future__ import annotations
@@ -31,7 +33,8 @@ def main() -> None:
     ctx = sys.argv[1]
     backend = VOBackend(ctx)
     profile = MotionProfile()
-    rng = np.random.default_rng(0)
+    # the study's streams (tuner.study.run_study, seed 0)
+    theta_rng, rng = (np.random.default_rng(s) for s in np.random.SeedSequence(0).spawn(2))
     recs, truths = [], []
     for _ in range(3):
         t = profile.time_grid(1.0 / backend.camera.fps)
@@ -44,7 +47,7 @@ def main() -> None:
     akf = AKFConfig()
     clock = np.arange(int(np.floor(max(r.duration for r in recs) / akf.dt)) + 1) * akf.dt
     rows = []
-    for theta in np.random.default_rng(0).uniform(-1, 1, (40, 6)):
+    for theta in theta_rng.uniform(-1, 1, (40, 6)):
         params = VO_SPACE.to_physical(theta)
         dense = [observations_on_clock(*backend.observe(r, params), clock) for r in recs]
         trace = run_akf(np.stack([d[0] for d in dense]), np.stack([d[1] for d in dense]), akf)

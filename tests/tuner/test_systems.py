@@ -24,19 +24,16 @@ def test_one_generator_per_theta_reproduces_that_theta_alone() -> None:
 
 
 def test_equal_generators_give_common_random_numbers() -> None:
-    system = SimSystem(model="DN")
-    near = np.zeros((2, 6))
-    near[1, 0] = 0.05
-    common = system.run(near, 3, [_gen(4), _gen(4)])
-    independent = system.run(near, 3, [_gen(4), _gen(5)])
-    # Same draws: the tiny change of θ changes SSE a little and in the same direction for all
-    # executions; independent draws scatter it both ways.
-    d_common = common.sse[1] - common.sse[0]
-    d_indep = independent.sse[1] - independent.sse[0]
-    assert np.all(d_common > 0)
-    assert np.std(d_common) < np.std(d_indep)
+    system = SimSystem(model="DNRC")
+    # The simulator's draws do not depend on θ: equal generator states, equal true motions.
+    a = system.robot.simulate(np.zeros((3, 6)), _gen(4))
+    b = system.robot.simulate(np.full((3, 6), 0.4), _gen(4))
+    np.testing.assert_array_equal(a.truth, b.truth)
+    assert not np.array_equal(a.obs, b.obs)  # but θ changes what the sensor makes of them
     same = system.run(np.zeros((2, 6)), 3, [_gen(4), _gen(4)])
     np.testing.assert_array_equal(same.sse[0], same.sse[1])
+    other = system.run(np.zeros((2, 6)), 3, [_gen(4), _gen(5)])
+    assert not np.array_equal(other.sse[0], other.sse[1])
 
 
 def test_generator_count_must_match_thetas() -> None:
