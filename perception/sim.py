@@ -69,6 +69,14 @@ class SensorData:
     mask: np.ndarray
     truth: np.ndarray | None
 
+    @staticmethod
+    def stack(items: list[SensorData]) -> SensorData:
+        """Concatenate batches on one clock along the execution axis B."""
+        truth = None if any(d.truth is None for d in items) else np.concatenate(
+            [d.truth for d in items])  # type: ignore[misc]
+        return SensorData(t=items[0].t, obs=np.concatenate([d.obs for d in items]),
+                          mask=np.concatenate([d.mask for d in items]), truth=truth)
+
 
 def hardness(velocity: np.ndarray, theta: np.ndarray) -> np.ndarray:
     """Eq. 13: κ = ‖v‖₂ ‖θ‖₂². ``velocity`` (B, T, 3), ``theta`` (B, d) -> (B, T)."""

@@ -97,26 +97,21 @@ class SimSystem(System):
             raise ValueError("executions must be at least 1")
         flat = np.repeat(thetas, executions, axis=0)
         if isinstance(rng, np.random.Generator):
+            step = self.chunk
+
             def simulate(lo: int, hi: int) -> SensorData:
                 return self.robot.simulate(flat[lo:hi], rng)
         else:
             rngs = list(rng)
             if len(rngs) != len(thetas):
                 raise ValueError(f"got {len(rngs)} generators for {len(thetas)} parameter sets")
+            step = max(executions, self.chunk // executions * executions)  # whole rows
 
             def simulate(lo: int, hi: int) -> SensorData:
-                # chunks hold whole rows of executions (see ``step`` below)
                 rows = range(lo // executions, hi // executions)
-                parts = [self.robot.simulate(thetas[[r] * executions], rngs[r]) for r in rows]
-                return SensorData(
-                    t=parts[0].t,
-                    obs=np.concatenate([d.obs for d in parts]),
-                    mask=np.concatenate([d.mask for d in parts]),
-                    truth=np.concatenate([d.truth for d in parts]),  # type: ignore[misc]
-                )
+                return SensorData.stack(
+                    [self.robot.simulate(thetas[[r] * executions], rngs[r]) for r in rows])
 
-        step = self.chunk if isinstance(rng, np.random.Generator) else max(
-            executions, self.chunk // executions * executions)
         parts = []
         start_s = score_start(self.score_from, self.robot.profile)
         for start in range(0, len(flat), step):

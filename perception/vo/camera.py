@@ -143,15 +143,12 @@ class CameraModel:
         half_diag = np.sqrt(2.0) * self.centre
         # Fractions of the way from the previous frame's pose at which each sub-frame is taken.
         frac_sub = 1.0 - self.exposure_s / (t - prev_t)
-        moved = (
-            np.hypot(*(pose[:, :2] - prev_pose[:, :2]).T) / self.scale_m_per_px
-            + np.abs(pose[:, 2] - prev_pose[:, 2]) * half_diag
-        ) * (self.exposure_s * self.fps)
+        step_m = np.hypot(*(pose[:, :2] - prev_pose[:, :2]).T)  # per frame
+        step_rad = np.abs(pose[:, 2] - prev_pose[:, 2])
+        moved = (step_m / self.scale_m_per_px + step_rad * half_diag) * (self.exposure_s * self.fps)
         # Camera shake (mecanum rollers): a random streak per exposure, centred on the pose so
         # that it blurs without displacing, with a length that grows with the wheel speed.
-        dts = np.maximum(t - prev_t, 1e-9)
-        wheel = (np.hypot(*(pose[:, :2] - prev_pose[:, :2]).T)
-                 + self.shake_lever_m * np.abs(pose[:, 2] - prev_pose[:, 2])) / dts
+        wheel = (step_m + self.shake_lever_m * step_rad) / np.maximum(t - prev_t, 1e-9)
         streak = np.zeros((n, 2))
         if self.shake_px_per_mps > 0:  # no draw without shake: older recordings stay the same
             streak = (self.shake_px_per_mps * wheel)[:, None] * rng.standard_normal((n, 2))
@@ -169,11 +166,9 @@ class CameraModel:
             acc.fill(0.0)
             for a, off in zip(alphas, offsets_px, strict=True):
                 p = prev_pose[k] + a * (pose[k] - prev_pose[k])
-                m = self.image_to_map(floor, p)
-                if off.any():
-                    # an image-plane shift of ``off`` px: map pixel of image (u, v) - off
-                    m = m.copy()
-                    m[:, 2] -= m[:, :2] @ off
+                m = self.image_to_map(floor, p)  # a fresh array
+                # an image-plane shift of ``off`` px: map pixel of image (u, v) - off
+                m[:, 2] -= m[:, :2] @ off
                 acc += cv2.warpAffine(img, m, dsize, flags=flags, borderMode=border)
             if len(alphas) not in shade:
                 shade[len(alphas)] = illum / len(alphas)
