@@ -20,6 +20,8 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from service.output_paths import prepare_output
+
 app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
@@ -41,7 +43,7 @@ def user_errors() -> Iterator[None]:
     """Turn the library's ValueErrors (bad input) into one-line CLI errors."""
     try:
         yield
-    except (ValueError, FileNotFoundError, PermissionError) as exc:
+    except (ValueError, OSError) as exc:
         raise fail(str(exc)) from None
 
 
@@ -81,7 +83,6 @@ def _system(system: str, model: str | None, context: str | None):
 
 
 def _write_json(path: Path, payload: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(payload, indent=2, default=_json_default) + "\n")
 
 
@@ -114,12 +115,14 @@ def study(
 ) -> None:
     """Run the paper's protocol (Sec. IV-D) and its analyses (Sec. IV-E)."""
     from service import figures
-    from tuner.study import run_study, summarize
+    from tuner.study import check_protocol, run_study, summarize
 
     with user_errors():
         if resamples < 1:
             raise ValueError("--resamples must be at least 1")
+        check_protocol(trials, local_trials, executions)
         sys_ = _system(system, model, context)
+        prepare_output(out, directory=True)
         total = trials + local_trials
         with progress_bar(f"study {sys_.label}", total) as update:
             result = run_study(
@@ -128,12 +131,12 @@ def study(
             )
         summary = summarize(result, resamples=resamples,
                             ns=tuple(n for n in range(1, 10) if n <= max(executions, 1)))
-    out.mkdir(parents=True, exist_ok=True)
-    _write_json(out / "summary.json", summary)
-    _write_trials_csv(out / "trials.csv", result)
-    title = f"{sys_.label}, {summary['trials_run']} trials × {executions}"
-    figures.tau_vs_n(summary["bootstrap"], out / "tau_vs_n.png", title)
-    figures.partition(summary["partition"], out / "partition.png", title)
+    with user_errors():
+        _write_json(out / "summary.json", summary)
+        _write_trials_csv(out / "trials.csv", result)
+        title = f"{sys_.label}, {summary['trials_run']} trials × {executions}"
+        figures.tau_vs_n(summary["bootstrap"], out / "tau_vs_n.png", title)
+        figures.partition(summary["partition"], out / "partition.png", title)
     _print_study(summary, out)
 
 
@@ -187,11 +190,17 @@ def sweep(
     with user_errors():
         if system != "sim":
             raise ValueError("sweep needs --system sim: the optimum θ* = 0 is known only there")
+        if executions < 1:
+            raise ValueError(f"--executions must be at least 1, got {executions}")
         sys_ = _system(system, model, None)
+        prepare_output(json_path)
+        if plot is not None:
+            prepare_output(plot)
         with progress_bar(f"sweep {sys_.label}", executions * len(RADII)) as update:
             result = radial_sweep(sys_, RADII, executions, seed, lambda d, t: update(d, t))
-    _write_json(json_path, result)
-    figures.sweep(result, plot or json_path.with_suffix(".png"), sys_.label)
+    with user_errors():
+        _write_json(json_path, result)
+        figures.sweep(result, plot or json_path.with_suffix(".png"), sys_.label)
     table = Table(title=f"{sys_.label} radial sweep ({executions} executions per r)")
     for col in ("r", "SSE", "APE", "SOL", "AOL", "obs"):
         table.add_column(col, justify="right")
@@ -217,6 +226,7 @@ def tune(
 ) -> None:
     """Tune in-process: a campaign of BUDGET trials, then validate the best θ with SSE."""
     from tuner import objectives, tuning
+    from tuner.strategies import make_strategy
 
     with user_errors():
         if budget < 1:
@@ -227,6 +237,10 @@ def tune(
         sys_ = _system(system, model, context)
         objectives.require_ground_truth(obj, sys_.has_ground_truth)
         options = {"acq_func": acquisition} if acquisition else {}
+        # Bad strategy names and options fail here, before the progress bar is drawn.
+        make_strategy(strategy, seed, sys_.space.dim, **options)
+        if json_path:
+            prepare_output(json_path)
         start = time.perf_counter()
         with progress_bar(f"tune {sys_.label} by {obj.value}", budget) as update:
             campaign = tuning.run_campaign(
@@ -255,7 +269,8 @@ def tune(
         ],
     }
     if json_path:
-        _write_json(json_path, payload)
+        with user_errors():
+            _write_json(json_path, payload)
     out = Console()
     out.print(f"best θ {np.round(best.theta, 3).tolist()} ({obj.value} = {best.raw(obj):.4g})")
     out.print(f"params {payload['best']['params']}")

@@ -19,6 +19,8 @@ from typing import Annotated
 
 import typer
 
+from service.output_paths import prepare_output
+
 _ENDPOINT_RE = re.compile(r"^[a-z][a-z0-9-]*/\S+$")
 ROBOTS = ("sim", "vo", "lo", "trivial")
 
@@ -289,6 +291,10 @@ def report(
     if not 0 < margin < 10:
         raise _fail("--margin must be in (0, 10), e.g. 0.1 for 10%")
     try:
+        prepare_output(out)
+    except ValueError as exc:
+        raise _fail(str(exc)) from None
+    try:
         data = _report_from_url(url, campaign, compare, margin) if url else _report_from_db(
             db, campaign, compare, margin)
     except LookupError as exc:
@@ -296,8 +302,10 @@ def report(
     except (OSError, ValueError) as exc:
         raise _fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__, 1) from None
     html = rep.render("compare.html" if compare else "campaign.html", data, standalone=True)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(html)
+    try:
+        out.write_text(html)
+    except OSError as exc:
+        raise _fail(f"cannot write {out}: {exc.strerror or exc}", 1) from None
     what = f"campaigns {campaign} and {compare}" if compare else f"campaign {campaign}"
     print(f"wrote {out} ({len(html) / 1e6:.1f} MB, self-contained) for {what}")
     if compare:
@@ -393,6 +401,7 @@ def demo(
 
     try:
         parse_http(http, allow_any=True)
+        prepare_output(out)
     except ValueError as exc:
         raise _fail(str(exc)) from None
     if verbose:
@@ -409,6 +418,8 @@ def demo(
         run_demo(options)
     except (DemoError, ServerError) as exc:
         raise _fail(str(exc), 1) from None
+    except OSError as exc:  # the report could not be written after all
+        raise _fail(f"{exc.strerror or exc}: {exc.filename or options.out}", 1) from None
     except ValueError as exc:
         raise _fail(str(exc)) from None
     except KeyboardInterrupt:

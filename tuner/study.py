@@ -35,6 +35,14 @@ class StudyResult:
     seed: int
 
 
+def check_protocol(trials: int, local_trials: int, executions: int) -> None:
+    """Raise ``ValueError`` for trial counts no study can run (callers check before starting)."""
+    if trials < 2:
+        raise ValueError("trials must be at least 2")
+    if local_trials < 0 or executions < 1:
+        raise ValueError("local_trials must be >= 0 and executions >= 1")
+
+
 def run_study(
     system: System,
     trials: int = 100,
@@ -45,10 +53,7 @@ def run_study(
     progress: Callable[[int, int], None] | None = None,
 ) -> StudyResult:
     """Run the protocol on ``system``; ``progress(trials_done, trials_total)`` is called often."""
-    if trials < 2:
-        raise ValueError("trials must be at least 2")
-    if local_trials < 0 or executions < 1:
-        raise ValueError("local_trials must be >= 0 and executions >= 1")
+    check_protocol(trials, local_trials, executions)
     if not system.has_ground_truth:
         raise ValueError("the study protocol ranks against SSE and needs ground truth")
     theta_rng, exec_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(2))

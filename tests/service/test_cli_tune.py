@@ -64,9 +64,12 @@ def test_acquisition_option_reaches_gp_bo(tmp_path: Path) -> None:
         (["--strategy", "nope"], "unknown strategy 'nope'"),
         (["--model", "Q"], "unknown sensor model 'Q'"),
         (["--executions", "0"], "--executions must be at least 1"),
+        (["--acquisition", "XX"], "unknown acq_func 'XX'"),
+        (["--json", "."], "is a directory"),
     ],
 )
 def test_bad_arguments_give_a_one_line_error(args: list[str], message: str) -> None:
+    """The error is the only output: bad input is refused before the progress bar starts."""
     base = {"--model": "DN", "--budget": "2", "--executions": "1", "--validate": "0"}
     for flag, value in zip(args[::2], args[1::2], strict=True):
         base[flag] = value
@@ -76,6 +79,7 @@ def test_bad_arguments_give_a_one_line_error(args: list[str], message: str) -> N
     lines = [line for line in result.output.splitlines() if line.strip()]
     errors = [line for line in lines if line.startswith("error:")]
     assert len(errors) == 1, result.output
+    assert lines == errors, result.output
     assert message in errors[0]
     assert "Traceback" not in result.output
     assert isinstance(result.exception, SystemExit)
