@@ -515,6 +515,12 @@ def create_app(
         (convergence; with ground truth τ-b, r-partitions, bootstrap τ vs N; validation)."""
         return _report_json(report.campaign_report(eng, campaign_id))
 
+    @app.get("/api/overview", tags=["report"])
+    def overview_report() -> Response:
+        """Everything the campaign list (``/``) shows: per campaign status, progress, best
+        value and validation, formatted, and the suggested comparisons."""
+        return _report_json(report.index_report(eng))
+
     @app.get("/api/compare", tags=["report"])
     def compare_report(
         a: Annotated[int, Query(ge=1, le=MAX_ID, description="campaign A (e.g. APE-tuned)")],

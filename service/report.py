@@ -818,14 +818,24 @@ def compare_report(
 
 
 def index_report(engine: Engine) -> dict[str, Any]:
-    """The campaign list of ``/``: status, progress, best value, validation, compare links."""
+    """The campaign list of ``/``: status, progress, best value, validation, compare links.
+
+    The page polls ``/api/overview`` (this dict) and updates each row in place; it reloads
+    itself when campaigns appear or disappear. ``display`` holds each row's cells under
+    ``c{id}.status``, ``c{id}.progress``, ``c{id}.best``, ``c{id}.best_trial`` and
+    ``c{id}.validation``; ``display["ids"]`` is the shown ids, comma-separated.
+    """
     rows = []
+    display: dict[str, str | None] = {}
+    live = False
     views = engine.list_campaigns()
     for view in views:
         c = view.campaign
         best = engine.store.best_trial(c.id)
         val = engine.get_validation(c.id)
-        rows.append({
+        live = live or c.status in ACTIVE_STATUSES or (
+            val is not None and val.status in ACTIVE_STATUSES)
+        row = {
             "id": c.id, "name": c.name, "system": c.system, "context": c.context,
             "objective": c.objective, "strategy": c.strategy, "status": c.status,
             "progress": f"{view.progress.trials_completed} / {view.progress.budget}",
@@ -834,12 +844,23 @@ def index_report(engine: Engine) -> dict[str, Any]:
             "validation": None if val is None else (
                 f"{fmt(val.sse_mean)} ({val.n})" if val.complete else val.status),
             "created_at": fmt_time(c.created_at),
+        }
+        rows.append(row)
+        key = f"c{c.id}."
+        display.update({
+            key + "status": c.status, key + "progress": row["progress"],
+            key + "best": row["best"] or "\u2014",
+            key + "best_trial": "" if best is None else f"(trial {best.seq})",
+            key + "validation": row["validation"] or "\u2014",
         })
+    display["ids"] = ",".join(str(r["id"]) for r in rows)
+    display["updated"] = datetime.now(UTC).strftime("%H:%M:%S")
     pairs = suggested_pairs(views)
     return json_safe({"kind": "index", "campaigns": rows, "pairs": pairs,
-                      # The list is not polled (reload it): no "live" badge.
-                      "flags": {"live": False},
-                      "display": {}, "figures": {}, "urls": {"api": None},
+                      # "live" while any campaign or validation runs; "poll" always: a new
+                      # campaign can be created at any time.
+                      "flags": {"live": live, "poll": True},
+                      "display": display, "figures": {}, "urls": {"api": "/api/overview"},
                       "generated_at": datetime.now(UTC)})
 
 

@@ -1,5 +1,6 @@
 /* APE Tuner report pages: draw the figures of the embedded report data, and while anything can
- * still change, poll the REST API every 2 s and apply the new data without a reload.
+ * still change (flags.live), poll the REST API every 2 s and apply the new data without a
+ * reload; pages with flags.poll (the campaign list) keep polling every 10 s when idle.
  *
  * The data (see service/report.py) carries every shown value pre-formatted in `display`;
  * elements say what they show:
@@ -15,6 +16,7 @@
 (function () {
   "use strict";
   var POLL_MS = 2000;
+  var IDLE_POLL_MS = 10000;  // pages with flags.poll but nothing running (the campaign list)
   var CONFIG = { displaylogo: false, responsive: true };
   var node = document.getElementById("report-data");
   var state = {
@@ -74,15 +76,25 @@
 
   function schedule() {
     var d = state.data;
-    if (state.polling || !d.flags || !d.flags.live || !d.urls || !d.urls.api) { return; }
+    var flags = d.flags || {};
+    if (state.polling || !(flags.live || flags.poll) || !d.urls || !d.urls.api) { return; }
     state.polling = true;
-    setTimeout(poll, POLL_MS);
+    setTimeout(poll, flags.live ? POLL_MS : IDLE_POLL_MS);
+  }
+
+  // The campaign list binds existing rows only: when campaigns appear or go, reload it.
+  function rowsChanged(d) {
+    return d.kind === "index" && state.data.display && d.display &&
+      d.display.ids !== state.data.display.ids;
   }
 
   function poll() {
     fetch(state.data.urls.api, { cache: "no-store", headers: { Accept: "application/json" } })
       .then(function (r) { if (!r.ok) { throw new Error("HTTP " + r.status); } return r.json(); })
-      .then(function (d) { state.data = d; state.polls += 1; return apply(d); })
+      .then(function (d) {
+        if (rowsChanged(d)) { window.location.reload(); return; }
+        state.data = d; state.polls += 1; return apply(d);
+      })
       .catch(function () { state.errors += 1; })  // server restarting: try again next time
       .then(function () { state.polling = false; schedule(); });
   }

@@ -234,6 +234,39 @@ def test_running_campaign_pages_update_without_a_reload(site: Site, browser: Any
         site.engine.cancel_campaign(cid)  # DN is free again for the next test
 
 
+def test_campaign_list_follows_running_campaigns_and_shows_new_ones(site: Site, page: Page,
+                                                                     shots: Path) -> None:
+    """``/`` updates a running campaign's row in place and reloads when a campaign appears."""
+    cid = site.engine.create_campaign(report_spec("live list")).campaign.id
+    try:
+        site.drive(cid, max_jobs=1)
+        page.open(site.url + "/")
+        page.page.evaluate("window.__sameDocument = true")
+        assert page.text(f"progress-{cid}") == "1 / 4"
+        assert page.text(f"status-{cid}") == "running"
+        site.drive(cid, max_jobs=1)
+        page.page.wait_for_function(
+            f"""() => document.querySelector('[data-testid="progress-{cid}"]').innerText
+                     === "2 / 4" """, timeout=10_000)
+        assert page.page.evaluate("window.__sameDocument") is True  # updated, not reloaded
+        best = api(site, f"/api/campaigns/{cid}")["best"]
+        assert number(page.text(f"best-{cid}")) == pytest.approx(best["value"], rel=1e-3)
+        site.drive(cid)  # to the end: the badge follows the status
+        page.page.wait_for_function(
+            f"""() => document.querySelector('[data-testid="status-{cid}"]').className
+                     === "badge s-completed" """, timeout=10_000)
+        assert page.text(f"status-{cid}") == "completed"
+        new = site.engine.create_campaign(report_spec("appears")).campaign.id
+        page.page.wait_for_selector(f'[data-testid="progress-{new}"]', timeout=15_000)
+        assert page.text(f"progress-{new}") == "0 / 4"
+        page.shot(shots / "index-live.png")
+        assert page.errors == []
+        site.engine.cancel_campaign(new)  # DN is free again for the next test
+    finally:
+        if site.engine.store.get_campaign(cid).status in ("pending", "running"):
+            site.engine.cancel_campaign(cid)
+
+
 def test_validate_button_starts_a_validation(site: Site, page: Page, shots: Path) -> None:
     """On a finished campaign without validation, the button POSTs and the page follows."""
     cid = site.engine.create_campaign(report_spec("to validate")).campaign.id

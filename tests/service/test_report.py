@@ -213,6 +213,37 @@ def test_pages_of_every_state_render_and_unknown_ids_are_404(
         assert c.get("/static/report.js").status_code == 200
 
 
+def test_overview_lists_every_campaign_as_the_index_shows_it(
+    engine: Engine, filled: dict[str, int]
+) -> None:
+    """``/api/overview`` is what ``/`` polls: one set of cells per campaign, live while any
+    campaign runs, and the same values as the campaign's own REST resource."""
+    app = create_app(engine=engine, start_engine=False)
+    with TestClient(app) as c:
+        data = c.get("/api/overview").json()
+        campaigns = c.get("/api/campaigns").json()
+    assert data["kind"] == "index" and data["urls"]["api"] == "/api/overview"
+    assert data["flags"] == {"live": True, "poll": True}  # "running" and "empty" are active
+    assert data["display"]["ids"] == ",".join(str(x["id"]) for x in campaigns)
+    for x in campaigns:
+        key = f"c{x['id']}."
+        assert data["display"][key + "status"] == x["status"]
+        p = x["progress"]
+        assert data["display"][key + "progress"] == f"{p['trials_completed']} / {p['budget']}"
+        with TestClient(app) as c:
+            best = c.get(f"/api/campaigns/{x['id']}").json()["best"]  # the list has no best
+        shown = data["display"][key + "best"]
+        if best is None:
+            assert shown == "\u2014" and data["display"][key + "best_trial"] == ""
+        else:
+            assert float(shown) == pytest.approx(best["value"], rel=1e-3)
+    assert data["display"][f"c{filled['ape']}.validation"].endswith("(4)")
+    for name in ("running", "empty"):
+        engine.cancel_campaign(filled[name])
+    with TestClient(app) as c:
+        assert c.get("/api/overview").json()["flags"] == {"live": False, "poll": True}
+
+
 # -- apetune report -------------------------------------------------------------------------
 
 
