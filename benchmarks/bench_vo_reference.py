@@ -18,13 +18,12 @@ import sys
 import numpy as np
 from scipy.stats import kendalltau
 
-from perception.akf import AKFConfig, run_akf
+from perception.akf import AKFConfig
 from perception.metrics import compute_metrics
-from perception.mocap import body_velocity_from_poses
 from perception.params import VO_SPACE
 from perception.trajectory import MotionProfile, true_velocity
 from perception.vo.backend import VOBackend
-from tuner.odometry import observations_on_clock
+from tuner.odometry import filter_recordings, score_recordings
 
 
 def main() -> None:
@@ -45,27 +44,19 @@ def main() -> None:
         replay.bit_generator.state = state
         truths.append((t, true_velocity(profile, backend.dynamics, t, replay)[0]))
     akf = AKFConfig()
-    clock = np.arange(int(np.floor(max(r.duration for r in recs) / akf.dt)) + 1) * akf.dt
     rows = []
     for theta in theta_rng.uniform(-1, 1, (40, 6)):
-        params = VO_SPACE.to_physical(theta)
-        dense = [observations_on_clock(*backend.observe(r, params), clock) for r in recs]
-        trace = run_akf(np.stack([d[0] for d in dense]), np.stack([d[1] for d in dense]), akf)
-        by_mocap, by_truth = [], []
-        for i, rec in enumerate(recs):
-            sub = type(trace)(trace.x[i : i + 1], trace.p_trace[i : i + 1],
-                              trace.loglik[i : i + 1])
-            tv, vm = body_velocity_from_poses(rec.mocap_t, rec.mocap_pose)
-            keep = tv <= clock[-1]
-            by_mocap.append(compute_metrics(clock, sub, vm[None, keep], tv[keep], start=0.0))
-            t, v = truths[i]
+        # The product's path (tuner.odometry), then the same trace against the exact velocity.
+        clock, trace = filter_recordings(backend, recs, VO_SPACE.to_physical(theta), akf)
+        mocap = score_recordings(clock, trace, recs, start=0.0)
+        by_truth = []
+        for i, (t, v) in enumerate(truths):
             exact = np.stack([np.interp(clock, t, v[:, k]) for k in range(3)], axis=-1)
-            by_truth.append(compute_metrics(clock, sub, exact[None], start=0.0))
-        if any(m.n_obs[0] == 0 for m in by_mocap):
+            by_truth.append(compute_metrics(clock, trace.rows(i), exact[None], start=0.0))
+        if np.any(mocap.n_obs == 0):
             continue
-        scores = [np.mean([getattr(m, f)[0] for m in by_mocap]) for f in ("ape", "sol", "aol")]
-        sse_mocap = np.mean([m.sse[0] for m in by_mocap])
-        rows.append([sse_mocap, np.mean([m.sse[0] for m in by_truth]), *scores])
+        scores = [float(np.mean(getattr(mocap, f))) for f in ("ape", "sol", "aol")]
+        rows.append([float(np.mean(mocap.sse)), np.mean([m.sse[0] for m in by_truth]), *scores])
         print(len(rows), " ".join(f"{x:.3e}" for x in rows[-1]), flush=True)
     a = np.array(rows)
     for name, ref in (("mocap", a[:, 0]), ("exact", a[:, 1])):

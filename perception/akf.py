@@ -293,6 +293,11 @@ class FilterTrace:
     p_trace: np.ndarray
     loglik: np.ndarray
 
+    def rows(self, index: int | slice) -> FilterTrace:
+        """The executions ``index`` of the batch, keeping the batch axis (an int gives B = 1)."""
+        sel = slice(index, index + 1) if isinstance(index, int) else index
+        return FilterTrace(self.x[sel], self.p_trace[sel], self.loglik[sel])
+
 
 def run_akf(
     obs: np.ndarray,

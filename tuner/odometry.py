@@ -18,7 +18,7 @@ from typing import Protocol
 
 import numpy as np
 
-from perception.akf import AKFConfig, run_akf
+from perception.akf import AKFConfig, FilterTrace, run_akf
 from perception.metrics import ExecutionMetrics, compute_metrics
 from perception.mocap import body_velocity_from_poses
 from perception.params import ParamSpace
@@ -64,6 +64,39 @@ def observations_on_clock(
     return obs, mask
 
 
+def filter_recordings(
+    backend: OdometryBackend,
+    recordings: list[Recording],
+    params: dict[str, int | float],
+    akf: AKFConfig,
+) -> tuple[np.ndarray, FilterTrace]:
+    """Replay ``recordings`` (N) through ``backend`` with ``params`` and filter all of them at
+    once: the filter clock ``t`` (T,) in s, covering the longest recording, and the trace."""
+    t = np.arange(int(np.floor(max(r.duration for r in recordings) / akf.dt)) + 1) * akf.dt
+    dense = [observations_on_clock(*backend.observe(r, params), t) for r in recordings]
+    trace = run_akf(np.stack([d[0] for d in dense]), np.stack([d[1] for d in dense]), akf)
+    return t, trace
+
+
+def score_recordings(
+    t: np.ndarray,
+    trace: FilterTrace,
+    recordings: list[Recording],
+    start: float | None = None,
+) -> ExecutionMetrics:
+    """Metrics (N,) of a :func:`filter_recordings` trace, SSE against each recording's
+    differentiated motion capture (NaN without it), scored from ``start`` s on."""
+    out = []
+    for i, rec in enumerate(recordings):
+        if rec.has_ground_truth:
+            tv, v = body_velocity_from_poses(rec.mocap_t, rec.mocap_pose)
+            keep = tv <= t[-1]
+            out.append(compute_metrics(t, trace.rows(i), v[None, keep], tv[keep], start=start))
+        else:
+            out.append(compute_metrics(t, trace.rows(i), start=start))
+    return ExecutionMetrics.stack(out)
+
+
 def evaluate_recordings(
     backend: OdometryBackend,
     recordings: list[Recording],
@@ -72,22 +105,9 @@ def evaluate_recordings(
     start: float | None = None,
 ) -> ExecutionMetrics:
     """Metrics (N,) of replaying ``recordings`` through ``backend`` with ``params``, scored
-    from ``start`` seconds on (the end of the AKF's standing-still initialisation)."""
-    t = np.arange(int(np.floor(max(r.duration for r in recordings) / akf.dt)) + 1) * akf.dt
-    dense = [observations_on_clock(*backend.observe(r, params), t) for r in recordings]
-    obs = np.stack([d[0] for d in dense])
-    mask = np.stack([d[1] for d in dense])
-    trace = run_akf(obs, mask, akf)
-    out = []
-    for i, rec in enumerate(recordings):
-        sub = type(trace)(trace.x[i : i + 1], trace.p_trace[i : i + 1], trace.loglik[i : i + 1])
-        if rec.has_ground_truth:
-            tv, v = body_velocity_from_poses(rec.mocap_t, rec.mocap_pose)
-            keep = tv <= t[-1]
-            out.append(compute_metrics(t, sub, v[None, keep], tv[keep], start=start))
-        else:
-            out.append(compute_metrics(t, sub, start=start))
-    return ExecutionMetrics.stack(out)
+    from ``start`` seconds on (None: the whole execution)."""
+    t, trace = filter_recordings(backend, recordings, params, akf)
+    return score_recordings(t, trace, recordings, start)
 
 
 @dataclass

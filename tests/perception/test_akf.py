@@ -185,3 +185,16 @@ def test_r_method_is_checked() -> None:
         AKFConfig(r_method="lag", diagonal=False)
     with pytest.raises(ValueError, match="H = I"):
         AdaptiveKalmanFilter(AKFConfig(max_accel=(1.0, 1.0)), batch=1, H=np.ones((1, 2)))
+
+
+def test_trace_rows_select_executions_and_keep_the_batch_axis() -> None:
+    rng = np.random.default_rng(3)
+    obs = rng.normal(size=(4, 30, 3))
+    mask = rng.random((4, 30)) < 0.7
+    trace = run_akf(obs, mask)
+    one = trace.rows(2)
+    assert one.x.shape == (1, 30, 3) and one.p_trace.shape == (1, 30)
+    alone = run_akf(obs[2:3], mask[2:3])  # executions of a batch are filtered independently
+    np.testing.assert_array_equal(one.x, alone.x)
+    np.testing.assert_array_equal(one.loglik, alone.loglik)
+    np.testing.assert_array_equal(trace.rows(slice(1, 3)).p_trace, trace.p_trace[1:3])
