@@ -253,7 +253,7 @@ def test_campaign_list_follows_running_campaigns_and_shows_new_ones(site: Site, 
         assert number(page.text(f"best-{cid}")) == pytest.approx(best["value"], rel=1e-3)
         site.drive(cid)  # to the end: the badge follows the status
         page.page.wait_for_function(
-            f"""() => document.querySelector('[data-testid="status-{cid}"]').className
+            f"""() => document.querySelector('[data-testid="status-{cid}"] .badge').className
                      === "badge s-completed" """, timeout=10_000)
         assert page.text(f"status-{cid}") == "completed"
         new = site.engine.create_campaign(report_spec("appears")).campaign.id
