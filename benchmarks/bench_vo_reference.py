@@ -49,12 +49,12 @@ def main() -> None:
         # The product's path (tuner.odometry), then the same trace against the exact velocity.
         clock, trace = filter_recordings(backend, recs, VO_SPACE.to_physical(theta), akf)
         mocap = score_recordings(clock, trace, recs, start=0.0)
+        if np.any(mocap.n_obs == 0):
+            continue
         by_truth = []
         for i, (t, v) in enumerate(truths):
             exact = np.stack([np.interp(clock, t, v[:, k]) for k in range(3)], axis=-1)
             by_truth.append(compute_metrics(clock, trace.rows(i), exact[None], start=0.0))
-        if np.any(mocap.n_obs == 0):
-            continue
         scores = [float(np.mean(getattr(mocap, f))) for f in ("ape", "sol", "aol")]
         rows.append([float(np.mean(mocap.sse)), np.mean([m.sse[0] for m in by_truth]), *scores])
         print(len(rows), " ".join(f"{x:.3e}" for x in rows[-1]), flush=True)
