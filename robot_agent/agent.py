@@ -19,9 +19,17 @@ to ``stop_grace`` seconds; then the token is withdrawn and the session closed. E
 the job that were not run are re-leased by the server when the agent's token disappears or the
 lease expires. A second signal aborts at once (the session is still closed).
 
-A backend that raises stops the agent (exit status 1): a broken robot must not keep taking
-jobs. A non-retryable error reply to a report (e.g. ``unknown_job``: its campaign was deleted)
-drops that result and the job.
+While an execution runs, a thread renews the job's lease (``lease_renew`` on ``jobs/renew``,
+every third of the lease), so an execution of minutes keeps a lease of seconds; when the server
+answers that the lease ended (trial failed, cancelled, re-leased), the agent reports the
+execution in progress and runs no further execution of that job.
+
+A backend that raises does not stop the agent: :class:`~robot_agent.backends.ExecutionFailed`
+is reported as a failed execution with its code, reason and output tail, any other exception
+with code ``internal`` and its one-line message (a ``metrics`` failure when the metrics are
+outside the contract's domains); the server re-runs or drops it by the campaign's rule. A
+non-retryable error reply to a report (e.g. ``unknown_job``: its campaign was deleted) drops
+that result and the job.
 """
 
 from __future__ import annotations
@@ -32,6 +40,7 @@ import random
 import signal
 import threading
 import time
+import traceback
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -41,11 +50,15 @@ from types import FrameType
 
 import zenoh
 
-from robot_agent.backends import RobotBackend
+from robot_agent.backends import ExecutionFailed, RobotBackend
 from robot_agent.contract import messages as wire
 from robot_agent.contract.zenoh_config import zenoh_config, zenoh_error
 
 log = logging.getLogger("apetune.agent")
+
+#: Bounds of the period (s) at which a running execution's lease is renewed.
+RENEW_MIN_SECONDS = 0.5
+RENEW_MAX_SECONDS = 60.0
 
 
 class AgentError(RuntimeError):
@@ -91,7 +104,8 @@ class AgentOptions:
 
 @dataclass
 class AgentStats:
-    """What the agent did; ``dropped`` counts results given up (non-retryable or on stop)."""
+    """What the agent did; ``dropped`` counts results given up (non-retryable or on stop),
+    ``failures`` executions reported as failed, ``renewals`` lease renewals acknowledged."""
 
     jobs: int = 0
     executions: int = 0
@@ -100,6 +114,8 @@ class AgentStats:
     report_retries: int = 0
     dropped: int = 0
     empty_pulls: int = 0
+    failures: int = 0
+    renewals: int = 0
     errors: dict[str, int] = field(default_factory=dict)
 
 
@@ -274,35 +290,71 @@ class Agent:
             job.executions,
             job.lease_expires_at.isoformat(),
         )
-        for index, seed in zip(job.executions, job.seeds, strict=True):
-            if self.stopping:
-                log.info(
-                    "stopping: executions after %s of job %s left to others", index, job.job_id
-                )
-                return
-            started = _now()
-            try:
-                metrics = wire.Metrics.from_values(
-                    self.backend.run_execution(
-                        job.params, job.theta, seed, system=job.system, context=job.context
+        renewer = _Renewer(self, job)
+        try:
+            for index, seed in zip(job.executions, job.seeds, strict=True):
+                if self.stopping:
+                    log.info(
+                        "stopping: executions after %s of job %s left to others", index,
+                        job.job_id,
                     )
+                    return
+                if renewer.lost:
+                    log.warning("job %s: the server ended its lease; executions from %s on are "
+                                "left to it", job.job_id, index)
+                    return
+                started = _now()
+                with renewer.running():
+                    metrics, failure = self._execute(job, index, seed)
+                finished = _now()
+                self.stats.executions += 1
+                result = wire.ExecutionResult(
+                    job_id=job.job_id,
+                    trial_id=job.trial_id,
+                    index=index,
+                    metrics=metrics,
+                    failure=failure,
+                    agent=self.options.name,
+                    started_at=started,
+                    finished_at=finished,
                 )
-            except Exception as exc:  # includes metrics the contract cannot carry
-                log.exception("execution %s of trial %s failed", index, job.trial_id)
-                raise AgentError(f"backend failed on execution {index}: {exc}") from exc
-            finished = _now()
-            self.stats.executions += 1
-            result = wire.ExecutionResult(
-                job_id=job.job_id,
-                trial_id=job.trial_id,
-                index=index,
-                metrics=metrics,
-                agent=self.options.name,
-                started_at=started,
-                finished_at=finished,
+                if not self._report(result):
+                    return  # the job is gone (or we are stopping): do not run the rest
+        finally:
+            renewer.close()
+
+    def _execute(
+        self, job: wire.Job, index: int, seed: int
+    ) -> tuple[wire.Metrics | None, wire.Failure | None]:
+        """Run one execution: its metrics, or the failure that replaces them. Never raises
+        for the backend's sake: a failure is reported and the agent goes on serving."""
+        try:
+            values = self.backend.run_execution(
+                job.params, job.theta, seed, system=job.system, context=job.context
             )
-            if not self._report(result):
-                return  # the job is gone (or we are stopping): do not run the rest
+        except ExecutionFailed as exc:
+            self.stats.failures += 1
+            log.warning("execution %s of trial %s failed (%s): %s", index, job.trial_id,
+                        exc.code, exc.reason)
+            return None, wire.Failure(code=exc.code, reason=exc.reason,  # type: ignore[arg-type]
+                                      output_tail=exc.output_tail)
+        except Exception as exc:  # a bug or a broken robot: reported, never a crash loop
+            self.stats.failures += 1
+            log.exception("execution %s of trial %s raised", index, job.trial_id)
+            return None, wire.Failure(
+                code="internal", reason=wire.one_line(f"{type(exc).__name__}: {exc}"),
+                output_tail=wire.clip_tail(traceback.format_exc()),
+            )
+        try:
+            return wire.Metrics.from_values(values), None
+        except (TypeError, ValueError) as exc:  # metrics the contract cannot carry
+            self.stats.failures += 1
+            log.error("execution %s of trial %s: metrics out of domain: %s", index,
+                      job.trial_id, exc)
+            return None, wire.Failure(
+                code="metrics", reason=wire.one_line(f"metrics the contract cannot carry: {exc}"),
+                output_tail=wire.clip_tail(repr(values)),
+            )
 
     def _report(self, result: wire.ExecutionResult) -> bool:
         """Report until acknowledged. False when given up (non-retryable error, stop grace)."""
@@ -373,6 +425,75 @@ class Agent:
 
     def _count_error(self, code: str) -> None:
         self.stats.errors[code] = self.stats.errors.get(code, 0) + 1
+
+
+class _Renewer:
+    """Renews a job's lease while one of its executions runs (``lease_renew`` on
+    ``jobs/renew``), every third of the lease as the job states it (at least every
+    ``RENEW_MIN_SECONDS``, at most every ``RENEW_MAX_SECONDS``), so an execution longer than the
+    server's lease keeps it. ``lost`` turns True when the server answers that the lease ended;
+    a server without the queryable (an older release) is simply not renewed."""
+
+    def __init__(self, agent: Agent, job: wire.Job) -> None:
+        self._agent = agent
+        self._payload = wire.encode(wire.LeaseRenew(job_id=job.job_id, agent=agent.options.name))
+        left = (job.lease_expires_at - _now()).total_seconds()
+        # A clock skewed against the server's only makes renewals more frequent.
+        self.interval = min(RENEW_MAX_SECONDS, max(RENEW_MIN_SECONDS, left / 3.0))
+        self.job_id = job.job_id
+        self.lost = False
+        self._busy = threading.Event()
+        self._closed = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    @contextmanager
+    def running(self) -> Iterator[None]:
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._loop, daemon=True,
+                                            name=f"apetune-renew-{self.job_id[:8]}")
+            self._thread.start()
+        self._busy.set()
+        try:
+            yield
+        finally:
+            self._busy.clear()
+
+    def close(self) -> None:
+        self._closed.set()
+        self._busy.set()  # wake the loop so that it sees closed
+        if self._thread is not None:
+            self._thread.join(self._agent.options.pull_timeout + 1.0)
+
+    def _loop(self) -> None:
+        while not self._closed.is_set():
+            self._busy.wait()
+            if self._closed.wait(self.interval) or self.lost:
+                return
+            if self._busy.is_set():
+                self._renew()
+
+    def _renew(self) -> None:
+        kind, body = self._agent._query(self._agent.keys.jobs_renew, self._payload,
+                                        self._agent.options.pull_timeout)
+        if kind == "ok":
+            try:
+                state = wire.decode_lease_state(body)  # type: ignore[arg-type]
+            except wire.ProtocolError as exc:
+                log.error("bad lease state from server: %s", exc)
+                return
+            self._agent.stats.renewals += 1
+            if not state.active:
+                log.warning("job %s: lease ended on the server", self.job_id)
+                self.lost = True
+        elif kind == "error":
+            error: wire.ErrorReply = body  # type: ignore[assignment]
+            self._agent._count_error(error.code)
+            if not error.retryable:
+                log.warning("job %s: lease renewal refused: %s: %s", self.job_id, error.code,
+                            error.message)
+                self.lost = True
+        else:
+            log.debug("job %s: lease not renewed (%s)", self.job_id, body)
 
 
 @contextmanager

@@ -31,9 +31,12 @@ tuner's keys never collide with ROS's). A typical ``run_execution``:
 5. return ``metrics.row(0)`` and drive the robot back to its start pose.
 
 A backend must be safe to call again with the same ``seed`` after a crash (the server re-leases
-unreported executions), and should raise an exception when an execution fails for a reason that
-is not a property of the parameters (robot e-stopped, sensor unplugged): the agent then stops
-and the lease expires, rather than a bogus metric entering the campaign.
+unreported executions). When an execution yields no usable metrics it raises
+:class:`ExecutionFailed` (a code of ``contract.messages.FAILURE_CODES``, a one-line reason and
+the tail of its program's output): the agent reports that failure, which the server stores and
+re-runs or drops by the campaign's rule, and goes on serving. Any other exception is reported
+the same way with code ``internal`` and the exception's one-line message; never a made-up
+metric.
 """
 
 from __future__ import annotations
@@ -48,10 +51,39 @@ from typing import Any
 
 import numpy as np
 
-from robot_agent.contract.messages import Capabilities
+from robot_agent.contract.messages import (
+    FAILURE_CODES,
+    TAIL_BYTES,
+    Capabilities,
+    clip_tail,
+    one_line,
+)
 
 #: The metric keys every backend returns (same as perception.metrics.METRIC_NAMES).
 METRIC_KEYS: tuple[str, ...] = ("sse", "ape", "sol", "aol", "n_obs")
+
+
+class ExecutionFailed(RuntimeError):
+    """An execution produced no usable metrics: ``reason`` (one line) and ``output_tail`` (the
+    last :data:`~robot_agent.contract.messages.TAIL_BYTES` of the program's stdout+stderr).
+
+    ``code`` classifies the failure (``contract.messages.FAILURE_CODES``): ``spawn`` (the
+    program could not start), ``exit`` (non-zero status or killed by a signal), ``timeout``,
+    ``output`` (missing, empty, ambiguous or garbled output: the reader's ``<file>:<line>:
+    <what>``, including times that do not increase and non-finite values), ``time`` (a span
+    shorter than a filter step or longer than an hour), ``no_observation`` (a TUM of the start
+    pose only: the pipeline never tracked; the paper drops such trials), ``ground_truth`` (any
+    problem with the ground truth), ``metrics`` and ``internal`` (set by the agent).
+    """
+
+    def __init__(self, reason: str, output_tail: str = "", *, code: str = "output") -> None:
+        if code not in FAILURE_CODES:
+            raise ValueError(f"unknown failure code {code!r}; one of {', '.join(FAILURE_CODES)}")
+        # one line of bounded length and a tail that fits the wire, whatever was passed in
+        self.reason = one_line(reason)
+        self.output_tail = clip_tail(output_tail, TAIL_BYTES)
+        self.code = code
+        super().__init__(self.reason)
 
 
 class RobotBackend(ABC):
@@ -75,7 +107,7 @@ class RobotBackend(ABC):
 
         ``system``/``context`` are one of the pairs in :meth:`capabilities`. Deterministic in
         ``seed`` for a simulated robot; a real robot is as repeatable as the world allows.
-        Raises on a failure that is not the parameters' fault.
+        Raises :class:`ExecutionFailed` when the execution yields no usable metrics.
         """
 
     def close(self) -> None:  # noqa: B027 - an optional hook, not part of the contract

@@ -74,8 +74,10 @@ from perception.akf import run_akf
 from perception.metrics import compute_metrics
 from perception.odometry import observations_on_clock
 from perception.poses import body_twist, planar_body_velocity
-from robot_agent.backends import RobotBackend
-from robot_agent.contract.messages import Capabilities
+from robot_agent.backends import ExecutionFailed, RobotBackend
+from robot_agent.contract.messages import MAX_REASON_CHARS, TAIL_BYTES, Capabilities
+
+__all__ = ["MAX_REASON_CHARS", "TAIL_BYTES", "CommandBackend", "ExecutionFailed"]
 from tuner.formats import Trajectory, VelocityTrack, read_euroc, read_tum, read_velocity_csv
 from tuner.formats.bags import ODOMETRY, POSE_STAMPED, read_odometry, read_poses, topics
 
@@ -84,8 +86,6 @@ if TYPE_CHECKING:
 
 #: Placeholders every command gets besides the parameters' names.
 RESERVED_PLACEHOLDERS: tuple[str, ...] = ("params_json", "params_yaml", "out", "seed", "context")
-#: Bytes of the program's combined stdout/stderr kept with a failure.
-TAIL_BYTES = 2048
 #: What the program may write to ``{out}`` (the discovery rule, see the module doc).
 ODOMETRY_NAMES: tuple[str, ...] = ("odometry.tum", "odometry.csv", "odometry")
 TRUTH_NAMES: tuple[str, ...] = ("ground_truth.tum", "ground_truth.csv", "ground_truth")
@@ -93,33 +93,10 @@ TRUTH_NAMES: tuple[str, ...] = ("ground_truth.tum", "ground_truth.csv", "ground_
 MAX_DURATION_S = 3600.0
 #: Largest text output read (an hour of 200 Hz TUM poses is ~70 MiB).
 MAX_TEXT_BYTES = 512 << 20
-#: Longest failure reason kept (characters).
-MAX_REASON_CHARS = 500
 #: Seconds between SIGTERM and SIGKILL when a command is stopped.
 KILL_GRACE_S = 2.0
 #: Rate (Hz) at which ground-truth poses are differentiated, as with motion capture.
 TRUTH_RATE_HZ = 10.0
-
-
-class ExecutionFailed(RuntimeError):
-    """An execution produced no usable odometry: ``reason`` (one line) and ``output_tail`` (the
-    last :data:`TAIL_BYTES` of the program's stdout+stderr, decoded leniently).
-
-    ``code`` classifies the failure: ``spawn`` (the program could not start), ``exit``
-    (non-zero status or killed by a signal), ``timeout``, ``output`` (missing, empty, ambiguous
-    or garbled output: the reader's ``<file>:<line>: <what>``, including times that do not
-    increase and non-finite values), ``time`` (a span shorter than a filter step or longer
-    than :data:`MAX_DURATION_S`), ``no_observation`` (a TUM of the start pose only: the
-    pipeline never tracked; the paper drops such trials), ``ground_truth`` (any problem with
-    the ground truth).
-    """
-
-    def __init__(self, reason: str, output_tail: str = "", *, code: str = "output") -> None:
-        # one line of bounded length, whatever was passed in
-        self.reason = " ".join(str(reason).split())[:MAX_REASON_CHARS]
-        self.output_tail = output_tail
-        self.code = code
-        super().__init__(self.reason)
 
 
 class CommandBackend(RobotBackend):

@@ -3,8 +3,11 @@
 :class:`Dispatcher` opens one Zenoh session (``zenoh_config``) and declares
 
 * a queryable on ``<prefix>/v1/jobs/pull``: JobRequest → JobReply (``Engine.pull_job``);
-* a queryable on ``<prefix>/v1/results/report``: ExecutionResult → ResultAck
-  (``Engine.report_execution``, idempotent on (trial, index));
+* a queryable on ``<prefix>/v1/results/report``: ExecutionResult (metrics or a failure) →
+  ResultAck (``Engine.report_execution``, idempotent on (trial, index), a failure on (job,
+  index));
+* a queryable on ``<prefix>/v1/jobs/renew``: LeaseRenew → LeaseState (``Engine.renew_lease``,
+  an agent's heartbeat while an execution runs);
 * only queries on exactly these keys are served; a wildcard query that matches them (such as
   ``apetune/**``) gets an ``invalid`` error reply;
 * a liveliness subscriber (with history) on ``<prefix>/v1/agents/*``: PUT → ``agent_seen``,
@@ -62,6 +65,8 @@ class DispatchStats:
     pulls: int = 0
     jobs: int = 0
     reports: int = 0
+    failures: int = 0
+    renewals: int = 0
     duplicates: int = 0
     errors: dict[str, int] = field(default_factory=dict)
 
@@ -148,6 +153,7 @@ class Dispatcher:
         self._declared = [
             s.declare_queryable(self.keys.jobs_pull, self._on_pull),
             s.declare_queryable(self.keys.results_report, self._on_report),
+            s.declare_queryable(self.keys.jobs_renew, self._on_renew),
             s.liveliness().declare_subscriber(
                 self.keys.agents_all, self._on_liveliness, history=True
             ),
@@ -200,10 +206,13 @@ class Dispatcher:
     def _on_report(self, query: zenoh.Query) -> None:
         self._hand_over(query, self._serve_report)
 
+    def _on_renew(self, query: zenoh.Query) -> None:
+        self._hand_over(query, self._serve_renew)
+
     def _hand_over(self, query: zenoh.Query, serve: Callable[[bytes | None], tuple[bool, bytes]]):
         pool = self._pool
         key = str(query.key_expr)
-        if key not in (self.keys.jobs_pull, self.keys.results_report):
+        if key not in (self.keys.jobs_pull, self.keys.results_report, self.keys.jobs_renew):
             # A wildcard query (``apetune/**``) also reaches this queryable; answering it would
             # lease work to whoever sprayed the key space, and the reply would carry the
             # wildcard. Only the exact key expressions are served.
@@ -321,7 +330,29 @@ class Dispatcher:
             return self._fail("internal", f"report_execution failed: {type(exc).__name__}: {exc}")
         if ack.status == "duplicate":
             self.stats.duplicates += 1
+        elif result.failure is not None:
+            self.stats.failures += 1
         return True, wire.encode(ack)
+
+    def _serve_renew(self, data: bytes | None) -> tuple[bool, bytes]:
+        self.stats.renewals += 1
+        try:
+            request = wire.decode_lease_renew(data)
+        except wire.ProtocolError as exc:
+            return self._fail(exc.code, exc.message)
+        try:
+            state = self._engine.renew_lease(request)
+        except self._types.UnknownJob as exc:
+            return self._fail("unknown_job", str(exc) or f"unknown job {request.job_id}")
+        except ValueError as exc:  # InvalidReport: another agent's job
+            return self._fail("invalid", str(exc))
+        except self._db_errors as exc:
+            log.warning("database error in renew_lease: %s", exc)
+            return self._fail("unavailable", f"database unavailable: {type(exc).__name__}")
+        except Exception as exc:
+            log.exception("renew_lease failed for %s", request.job_id)
+            return self._fail("internal", f"renew_lease failed: {type(exc).__name__}: {exc}")
+        return True, wire.encode(state)
 
     def _agent_event(self, name: str, alive: bool) -> None:
         try:

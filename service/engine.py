@@ -98,6 +98,8 @@ from robot_agent.contract.messages import Capabilities, ExecutionResult, JobRequ
 from service.settings import Settings, get_settings
 from service.storage import (
     ACTIVE_STATUSES,
+    DEFAULT_FAILURE_RETRIES,
+    MAX_FAILURE_RETRIES,
     TUNING,
     VALIDATION,
     WILDCARD,
@@ -105,6 +107,7 @@ from service.storage import (
     CampaignRow,
     Conflict,
     ExecutionRow,
+    FailureRow,
     InvalidReport,
     Lease,
     NewCampaign,
@@ -232,6 +235,13 @@ class CampaignSpec(BaseModel):
         "{'policy': 'adaptive', 'min': 2, 'max': executions_per_trial}: a trial gets more "
         "executions only while it could still be the best (tuner.executions)",
     )
+    failures: dict[str, Any] | None = Field(
+        default=None,
+        description="the failure rule: {'retries': N} re-runs a failed execution (same seed) up "
+        f"to N times (0..{MAX_FAILURE_RETRIES}, default {DEFAULT_FAILURE_RETRIES}); when it "
+        "fails once more its trial is dropped as failed (no metric, counted in the budget, "
+        "told to the strategy as a dropped trial) and the campaign goes on",
+    )
     stop: dict[str, Any] | None = Field(
         default=None,
         description="stop before the budget once gp-bo's expected improvement stayed below "
@@ -268,6 +278,8 @@ class Progress:
     budget: int
     executions_recorded: int
     executions_total: int
+    #: completed trials dropped by the failure rule (also counted in ``trials_dropped``)
+    trials_failed: int = 0
 
     @property
     def fraction(self) -> float:
@@ -447,6 +459,12 @@ class Engine:
     def _advance(self, c: CampaignRow, n: TrialCounts, on_worker: bool) -> None:
         if c.kind == VALIDATION:
             # Its one trial was queued with it; there is nothing to ask, only to finish.
+            if n.failed and self.store.set_campaign_status(
+                c.id, "failed", expect=ACTIVE_STATUSES, now=self._clock(),
+                error="its trial failed: an execution kept failing (see the trial's failures)",
+            ):
+                log.info("validation %s of campaign %s failed", c.id, c.parent_id)
+                return
             if n.completed >= c.budget and self.store.set_campaign_status(
                 c.id, "completed", expect=ACTIVE_STATUSES, now=self._clock()
             ):
@@ -569,7 +587,7 @@ class Engine:
         out = []
         for t in trials:
             rows = sorted(by_trial.get(t.id, []), key=lambda e: e.index)
-            if not rows:
+            if not rows or t.failed:  # a failed trial is dropped whatever its other executions
                 out.append(TrialRecord(np.asarray(t.theta), dict(t.metrics), t.dropped))
                 continue
             m = ExecutionMetrics(*(np.array([[_nan(getattr(e, f)) for e in rows]])
@@ -739,15 +757,33 @@ class Engine:
             or str(int(trial_id)) != trial_id
         ):
             raise InvalidReport(f"trial_id {trial_id!r} is not one of this server's")
-        status = self.store.record_execution(
-            result.job_id, int(trial_id), result.index, result.metrics.as_floats(),
-            result.agent, result.started_at, result.finished_at,
-            now=self._clock(), extend_lease_seconds=self.settings.lease_seconds,
-        )
+        if result.failure is not None:
+            f = result.failure
+            status = self.store.record_failure(
+                result.job_id, int(trial_id), result.index, f.code, f.reason, f.output_tail,
+                result.agent, result.started_at, result.finished_at,
+                now=self._clock(), extend_lease_seconds=self.settings.lease_seconds,
+            )
+        else:
+            assert result.metrics is not None  # the contract gives exactly one of the two
+            status = self.store.record_execution(
+                result.job_id, int(trial_id), result.index, result.metrics.as_floats(),
+                result.agent, result.started_at, result.finished_at,
+                now=self._clock(), extend_lease_seconds=self.settings.lease_seconds,
+            )
         if status == "recorded":
             self.wake()  # the trial may have completed: let the worker refill now
         return ResultAck(job_id=result.job_id, trial_id=result.trial_id, index=result.index,
                          status=status)
+
+    def renew_lease(self, request: wire.LeaseRenew) -> wire.LeaseState:
+        """An agent's heartbeat while it runs an execution of ``request.job_id``: the lease is
+        extended to at least now + ``lease_seconds`` while active. UnknownJob / InvalidReport
+        as for a report."""
+        active, expires = self.store.renew_lease(
+            request.job_id, request.agent, lease_seconds=self.settings.lease_seconds,
+            now=self._clock())
+        return wire.LeaseState(job_id=request.job_id, active=active, expires_at=expires)
 
     # -- campaigns (any thread) -------------------------------------------------------------
 
@@ -826,6 +862,8 @@ class Engine:
                 raise SpecError("executions", f"the policy's {'max' if policy.adaptive else 'n'}"
                                 " must equal executions_per_trial (the most a trial runs)")
         options: dict[str, Any] = {}
+        if spec.failures is not None:
+            options["failures"] = {"retries": _failure_retries(spec.failures)}
         if spec.stop is not None:
             try:
                 rule = StopRule.parse(spec.stop)
@@ -1016,6 +1054,14 @@ class Engine:
             raise NotFound(f"trial {trial_id} not found in campaign {campaign_id}")
         return self.store.list_executions(trial_id)
 
+    def list_failures(self, campaign_id: int, trial_id: int) -> list[FailureRow]:
+        """Failed attempts of a trial's executions (NotFound as ``list_executions``)."""
+        self.store.get_campaign(campaign_id)
+        trial = self.store.get_trial(trial_id)
+        if trial.campaign_id != campaign_id:
+            raise NotFound(f"trial {trial_id} not found in campaign {campaign_id}")
+        return self.store.list_failures(trial_id)
+
     def list_agents(self) -> list[AgentRow]:
         return self.store.list_agents()
 
@@ -1027,6 +1073,19 @@ class Engine:
         except Exception as exc:
             database = f"error: {type(exc).__name__}"
         return {"database": database, "worker": "running" if self.running else "stopped"}
+
+
+def _failure_retries(rule: dict[str, Any]) -> int:
+    """``failures: {retries: N}`` checked: N an integer in 0..MAX_FAILURE_RETRIES."""
+    unknown = sorted(set(rule) - {"retries"})
+    if unknown:
+        raise SpecError("failures", f"unknown key(s) {', '.join(map(repr, unknown))}; "
+                        "the rule takes 'retries'")
+    n = rule.get("retries", DEFAULT_FAILURE_RETRIES)
+    if isinstance(n, bool) or not isinstance(n, int) or not 0 <= n <= MAX_FAILURE_RETRIES:
+        raise SpecError("failures", f"retries must be an integer in 0..{MAX_FAILURE_RETRIES}, "
+                        f"got {n!r}")
+    return n
 
 
 def _policy(c: CampaignRow) -> ExecutionPolicy:
@@ -1043,6 +1102,7 @@ def _progress(c: CampaignRow, n: TrialCounts) -> Progress:
         trials_completed=n.completed, trials_dropped=n.dropped, trials_queued=n.queued,
         trials_leased=n.leased, budget=c.budget, executions_recorded=n.executions,
         executions_total=(c.budget + (c.baseline is not None)) * c.executions_per_trial,
+        trials_failed=n.failed,
     )
 
 

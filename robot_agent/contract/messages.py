@@ -16,6 +16,11 @@ Exchanges (all are Zenoh queries, answered by exactly one reply)
     * ``get(JOBS_PULL, JobRequest)`` → ok reply :class:`JobReply`, or err reply :class:`ErrorReply`.
     * ``get(RESULTS_REPORT, ExecutionResult)`` → ok reply :class:`ResultAck`, or err reply
       :class:`ErrorReply`. Reporting is idempotent on ``(trial_id, index)``: retry until acked.
+      An execution that failed is reported the same way with a :class:`Failure` instead of
+      metrics (idempotent on ``(job_id, index)``).
+    * ``get(JOBS_RENEW, LeaseRenew)`` → ok reply :class:`LeaseState`, or err reply
+      :class:`ErrorReply`: the agent's heartbeat while an execution runs (optional: an agent
+      that never renews relies on each report extending its lease).
     * Liveliness token ``KeyExprs.agent(name)`` declared by each agent while it runs.
 
 Decoding is strict and never raises anything but :class:`ProtocolError`, whose ``code`` is one
@@ -88,7 +93,8 @@ class KeyExprs:
     """The key expressions of one deployment: ``<prefix>/v<PROTOCOL_VERSION>/...``.
 
     ``jobs_pull``: server queryable, query payload JobRequest. ``results_report``: server
-    queryable, query payload ExecutionResult. ``agents_all``: liveliness subscription of every
+    queryable, query payload ExecutionResult. ``jobs_renew``: server queryable, query payload
+    LeaseRenew. ``agents_all``: liveliness subscription of every
     agent token; :meth:`agent` is one agent's token.
     """
 
@@ -112,6 +118,10 @@ class KeyExprs:
     @property
     def results_report(self) -> str:
         return f"{self.root}/results/report"
+
+    @property
+    def jobs_renew(self) -> str:
+        return f"{self.root}/jobs/renew"
 
     @property
     def agents_prefix(self) -> str:
@@ -149,6 +159,7 @@ _AGENT_NAME_RE = re.compile(AGENT_NAME_PATTERN)
 KEYS = KeyExprs()
 JOBS_PULL = KEYS.jobs_pull
 RESULTS_REPORT = KEYS.results_report
+JOBS_RENEW = KEYS.jobs_renew
 AGENTS_ALL = KEYS.agents_all
 
 #: In ``Capabilities.contexts``, "every context of this system".
@@ -441,17 +452,105 @@ class Metrics(BaseModel):
         return {k: (float("nan") if v is None else float(v)) for k, v in self.model_dump().items()}
 
 
-class ExecutionResult(_Message):
-    """Agent → server on :data:`RESULTS_REPORT`: the metrics of execution ``index`` of a trial.
+#: Longest failure reason (characters, one line).
+MAX_REASON_CHARS = 500
+#: Largest output tail kept with a failure (bytes of UTF-8).
+TAIL_BYTES = 2048
 
-    ``started_at`` / ``finished_at`` are the agent's UTC clock around the execution.
+#: Why an execution failed (``Failure.code``); ``docs/PROTOCOL.md`` §3.3.1 says the same.
+FAILURE_CODES: dict[str, str] = {
+    "spawn": "the robot's program could not be started",
+    "exit": "the program exited with a non-zero status or was killed by a signal",
+    "timeout": "the execution did not finish within the agent's timeout",
+    "output": "missing, empty, ambiguous or garbled output (incl. times that do not increase, "
+              "non-finite values)",
+    "time": "the output's time span is shorter than a filter step or implausibly long",
+    "no_observation": "the pipeline never tracked: no observation to score",
+    "ground_truth": "the ground truth is missing, garbled or does not overlap the odometry",
+    "metrics": "the backend produced metrics outside the contract's domains",
+    "internal": "the backend raised an unexpected error (a bug, or a broken robot)",
+}
+FailureCode = Literal[
+    "spawn", "exit", "timeout", "output", "time", "no_observation", "ground_truth", "metrics",
+    "internal",
+]
+
+#: Characters a reason may not hold: every control character (it is one line).
+_REASON_BAD = re.compile(r"[\x00-\x1f\x7f-\x9f]")
+#: Characters a tail may not hold: control characters but tab, newline, carriage return.
+_TAIL_BAD = re.compile(r"[\x00-\x08\x0b\x0c\x0e-\x1f\x7f]")
+
+
+def one_line(text: str, limit: int = MAX_REASON_CHARS) -> str:
+    """``text`` as a failure reason: whitespace runs (newlines included) as one space, other
+    control characters dropped, at most ``limit`` characters; never empty."""
+    line = " ".join(_REASON_BAD.sub(" ", str(text)).split())[:limit]
+    return line or "no reason given"
+
+
+def clip_tail(text: str, limit: int = TAIL_BYTES) -> str:
+    """The last ``limit`` bytes (UTF-8) of ``text`` on character boundaries, with control
+    characters other than tab/newline/CR shown as U+FFFD (a database cannot store NUL)."""
+    clean = _TAIL_BAD.sub("\ufffd", str(text))
+    data = clean.encode("utf-8", errors="replace")
+    if len(data) <= limit:
+        return clean
+    return data[-limit:].decode("utf-8", errors="ignore")
+
+
+class Failure(BaseModel):
+    """Why an execution produced no metrics.
+
+    ``code``: one of :data:`FAILURE_CODES`. ``reason``: one line (no control character) of
+    1..:data:`MAX_REASON_CHARS` characters. ``output_tail``: the end of the program's
+    stdout/stderr, at most :data:`TAIL_BYTES` bytes of UTF-8, newlines and tabs allowed,
+    no other control character. Over-long or multi-line values are refused (``invalid``),
+    not cut: :func:`one_line` and :func:`clip_tail` are how an agent makes them fit.
+    """
+
+    model_config = ConfigDict(extra="ignore", frozen=True)
+
+    code: FailureCode
+    reason: Annotated[str, StringConstraints(min_length=1)]
+    output_tail: str = ""
+
+    @field_validator("reason")
+    @classmethod
+    def _one_line(cls, v: str) -> str:
+        if len(v) > MAX_REASON_CHARS:
+            raise _domain(f"reason has {len(v)} characters, more than {MAX_REASON_CHARS}")
+        if _REASON_BAD.search(v):
+            raise _domain("reason must be one line without control characters")
+        if not v.strip():
+            raise _domain("reason must not be blank")
+        return v
+
+    @field_validator("output_tail")
+    @classmethod
+    def _bounded_tail(cls, v: str) -> str:
+        size = len(v.encode("utf-8", errors="replace"))
+        if size > TAIL_BYTES:
+            raise _domain(f"output_tail has {size} bytes of UTF-8, more than {TAIL_BYTES}")
+        if _TAIL_BAD.search(v):
+            raise _domain("output_tail must not hold control characters other than tab, "
+                          "newline and carriage return")
+        return v
+
+
+class ExecutionResult(_Message):
+    """Agent → server on :data:`RESULTS_REPORT`: the outcome of execution ``index`` of a trial.
+
+    Exactly one of ``metrics`` (the execution ran and was scored) and ``failure`` (it failed:
+    no metric is made up) is given. ``started_at`` / ``finished_at`` are the agent's UTC clock
+    around the execution.
     """
 
     kind: Literal["execution_result"] = "execution_result"
     job_id: Identifier
     trial_id: Identifier
     index: Int = Field(ge=0, lt=MAX_EXECUTIONS)
-    metrics: Metrics
+    metrics: Metrics | None = None
+    failure: Failure | None = None
     agent: AgentName
     started_at: AwareDatetime
     finished_at: AwareDatetime
@@ -462,7 +561,13 @@ class ExecutionResult(_Message):
     def _ordered_times(self) -> ExecutionResult:
         if self.finished_at < self.started_at:
             raise ValueError("finished_at is before started_at")
+        if (self.metrics is None) == (self.failure is None):
+            raise _domain("give exactly one of metrics (a scored execution) and failure")
         return self
+
+    @property
+    def failed(self) -> bool:
+        return self.failure is not None
 
 
 class ResultAck(_Message):
@@ -479,6 +584,36 @@ class ResultAck(_Message):
     status: Literal["recorded", "duplicate"]
 
 
+class LeaseRenew(_Message):
+    """Agent → server on :data:`JOBS_RENEW`: "I am still running job ``job_id``".
+
+    Sent while an execution runs, every third of the lease (the reference agent), so that an
+    execution longer than the server's lease keeps its lease.
+    """
+
+    kind: Literal["lease_renew"] = "lease_renew"
+    job_id: Identifier
+    agent: AgentName
+
+
+class LeaseState(_Message):
+    """Server → agent, ok reply on :data:`JOBS_RENEW`.
+
+    ``active``: the lease still holds, now until ``expires_at`` (UTC). False when it ended
+    (its trial completed, failed or was cancelled, or it expired and was handed to another
+    agent, or a newer pull superseded it): finish or abandon the execution in progress, report
+    it anyway (it is stored while its index is still missing) and run no further execution of
+    the job.
+    """
+
+    kind: Literal["lease_state"] = "lease_state"
+    job_id: Identifier
+    active: StrictBool
+    expires_at: AwareDatetime
+
+    _iso = field_validator("expires_at", mode="before")(_iso_string)
+
+
 class ErrorReply(_Message):
     """Server → agent, err reply on either queryable. ``retryable``: send the same request again
     later (``unavailable``, ``internal``); otherwise retrying the same payload is pointless."""
@@ -489,7 +624,9 @@ class ErrorReply(_Message):
     retryable: StrictBool = False
 
 
-Message = JobRequest | JobReply | ExecutionResult | ResultAck | ErrorReply
+Message = (
+    JobRequest | JobReply | ExecutionResult | ResultAck | LeaseRenew | LeaseState | ErrorReply
+)
 M = TypeVar("M", bound=_Message)
 
 _KINDS: dict[str, type[_Message]] = {
@@ -497,6 +634,8 @@ _KINDS: dict[str, type[_Message]] = {
     "job_reply": JobReply,
     "execution_result": ExecutionResult,
     "result_ack": ResultAck,
+    "lease_renew": LeaseRenew,
+    "lease_state": LeaseState,
     "error": ErrorReply,
 }
 
@@ -712,3 +851,11 @@ def decode_result_ack(data: bytes | str | None) -> ResultAck:
 
 def decode_error_reply(data: bytes | str | None) -> ErrorReply:
     return decode(data, ErrorReply)
+
+
+def decode_lease_renew(data: bytes | str | None) -> LeaseRenew:
+    return decode(data, LeaseRenew)
+
+
+def decode_lease_state(data: bytes | str | None) -> LeaseState:
+    return decode(data, LeaseState)

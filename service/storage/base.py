@@ -47,6 +47,19 @@ Atomicity
   rows in a fixed order (campaign, then trial, then lease) to avoid deadlocks; a deadlock or
   serialisation failure that still happens is retried.
 
+Failed executions
+-----------------
+An agent may report that an execution *failed* (its program exited non-zero, timed out, wrote
+nothing usable, ...) instead of its metrics (``record_failure``). A failure is stored with its
+code, reason and output tail in a table of its own, never as metrics. The campaign's rule
+(``CampaignRow.failure_retries``, ``failures: {retries: N}``, default 1): the failed index is
+re-run, with the same seed, under a later lease up to N times; when it fails once more, the
+trial *fails*: it completes as a dropped trial with ``failed`` set and no metric, counts
+against the budget like any finished trial, is never the best, and the tuner is told it as a
+dropped trial (penalised, ``tuner.objectives.penalised_values``) so it proposes elsewhere.
+Failure reports are idempotent on (job, index); one for an index already recorded with
+metrics is a duplicate.
+
 All ``now`` arguments are aware UTC datetimes and default to the current time; they exist so
 tests can move the clock.
 """
@@ -63,6 +76,7 @@ from service.storage.records import (
     AgentRow,
     CampaignRow,
     ExecutionRow,
+    FailureRow,
     Lease,
     NewCampaign,
     RecordResult,
@@ -284,6 +298,50 @@ class Store(ABC):
         too. With ``extend_lease_seconds``, a still-active lease is extended to at least
         ``now + extend_lease_seconds`` (a report is a heartbeat).
         """
+
+    @abstractmethod
+    def record_failure(
+        self,
+        job_id: str,
+        trial_id: int,
+        index: int,
+        code: str,
+        reason: str,
+        output_tail: str,
+        agent: str,
+        started_at: datetime | None = None,
+        finished_at: datetime | None = None,
+        *,
+        now: datetime | None = None,
+        extend_lease_seconds: float | None = None,
+    ) -> RecordResult:
+        """Store one failed attempt of execution ``index`` (module docstring, "Failed
+        executions"); the same checks and errors as :meth:`record_execution`.
+
+        ``"duplicate"`` (nothing changes) when the index is already recorded with metrics, or
+        this job already reported its failure; else ``"recorded"``. The index's attempts so far
+        (this one included) above the campaign's ``failure_retries`` fail the trial (completed,
+        dropped, ``failed``, no metric defined, leases ended); otherwise the failed index stays
+        missing and is re-run under a later lease: the lease ends once each of its indices is
+        recorded or failed under it, and its trial is queued again.
+        """
+
+    @abstractmethod
+    def renew_lease(self, job_id: str, agent: str, *, lease_seconds: float,
+                    now: datetime | None = None) -> tuple[bool, datetime]:
+        """The agent still runs job ``job_id``: extend its lease, if still active, to at least
+        ``now + lease_seconds``. Returns ``(active, expires_at)``. UnknownJob for an unknown
+        job, InvalidReport when it was leased to another agent."""
+
+    @abstractmethod
+    def list_failures(self, trial_id: int) -> list[FailureRow]:
+        """Failed attempts of a trial's executions by index, then in the order they came
+        (NotFound if the trial does not exist)."""
+
+    @abstractmethod
+    def list_campaign_failures(self, campaign_id: int) -> list[FailureRow]:
+        """Every failed attempt of a campaign, by trial id, index, order (NotFound if the
+        campaign does not exist)."""
 
     @abstractmethod
     def expire_leases(self, now: datetime | None = None) -> int:

@@ -26,6 +26,11 @@ CAMPAIGN_KINDS: tuple[str, ...] = (TUNING, VALIDATION)
 FIXED_STRATEGY = "fixed"
 """Strategy name of a validation campaign: its one θ is given, no tuner is ever asked."""
 
+DEFAULT_FAILURE_RETRIES = 1
+"""How often a failed execution index is re-run before its trial is dropped as failed, unless
+the campaign's ``failures: {retries: N}`` option says otherwise."""
+MAX_FAILURE_RETRIES = 10
+
 WILDCARD = "*"
 """A context list containing ``"*"`` means every context of that system."""
 
@@ -110,6 +115,17 @@ class CampaignRow:
     def is_validation(self) -> bool:
         return self.kind == VALIDATION
 
+    @property
+    def failure_retries(self) -> int:
+        """Re-runs of a failed execution index before the trial fails (the failure rule)."""
+        return failure_retries(self.options)
+
+
+def failure_retries(options: Mapping[str, Any] | None) -> int:
+    """The failure rule of a campaign's ``options``: ``failures.retries``, else the default."""
+    rule = (options or {}).get("failures") or {}
+    return int(rule.get("retries", DEFAULT_FAILURE_RETRIES))
+
 
 @dataclass(frozen=True)
 class TrialCounts:
@@ -121,6 +137,8 @@ class TrialCounts:
     cancelled: int = 0
     dropped: int = 0
     executions: int = 0
+    #: completed trials dropped because an execution kept failing (counted in ``dropped`` too)
+    failed: int = 0
 
     @property
     def in_flight(self) -> int:
@@ -150,6 +168,9 @@ class TrialRow:
     racing: bool = False
     #: EI / |best| when this θ was proposed (campaigns with a stop rule), else None
     proposal_ei: float | None = None
+    #: dropped because an execution index failed more often than the campaign's failure
+    #: rule allows (then ``state`` is completed, ``dropped`` True and no metric is defined)
+    failed: bool = False
 
 
 @dataclass(frozen=True)
@@ -187,6 +208,27 @@ class ExecutionRow:
     @property
     def n_obs(self) -> int:
         return int(self.metrics.get("n_obs") or 0)
+
+
+@dataclass(frozen=True)
+class FailureRow:
+    """One failed attempt of execution ``index`` of a trial, as its agent reported it:
+    ``code`` (``robot_agent.contract.messages.FAILURE_CODES``), a one-line ``reason`` and the
+    end of the program's output (``output_tail``). ``attempt`` counts this index's failures
+    (1, 2, ...); ``job_id`` is the lease it was run under (one failure per job and index)."""
+
+    id: int
+    trial_id: int
+    index: int
+    attempt: int
+    code: str
+    reason: str
+    output_tail: str
+    agent: str
+    job_id: str
+    started_at: datetime | None
+    finished_at: datetime | None
+    recorded_at: datetime
 
 
 @dataclass(frozen=True)

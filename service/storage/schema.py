@@ -11,7 +11,9 @@ loses nothing:
 3. PostgreSQL: ``campaigns.system`` widened to 32 characters (declared systems' names);
 4. ``campaigns.options`` (baseline, warm start, executions policy; NULL reads as none),
    ``campaigns.stop_reason``, ``trials.executions_target`` and ``trials.racing`` (adaptive
-   executions), ``trials.proposal_ei`` (the stop rule's evidence).
+   executions), ``trials.proposal_ei`` (the stop rule's evidence);
+5. failed executions: ``trials.failed`` (a trial dropped by the failure rule); the table
+   ``execution_failures`` itself is new, so ``create_all`` makes it on an old database.
 
 Two servers starting on one PostgreSQL database serialise the upgrade on an advisory lock;
 SQLite writers of one process share the file's lock, and each step's ``ALTER`` is checked
@@ -87,7 +89,14 @@ def _add_campaign_options(conn: Connection, sqlite: bool) -> None:
                              + ("0" if sqlite else "false"))
 
 
-STEPS = (_add_validation_columns, _metrics_as_json, _widen_system, _add_campaign_options)
+def _add_failures(conn: Connection, sqlite: bool) -> None:
+    if "failed" not in _columns(conn, "trials"):
+        conn.exec_driver_sql("ALTER TABLE trials ADD COLUMN failed BOOLEAN NOT NULL DEFAULT "
+                             + ("0" if sqlite else "false"))
+
+
+STEPS = (_add_validation_columns, _metrics_as_json, _widen_system, _add_campaign_options,
+         _add_failures)
 
 
 def create_schema(db: Database) -> None:

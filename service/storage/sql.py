@@ -31,6 +31,7 @@ from service.storage.records import (
     CampaignRow,
     Conflict,
     ExecutionRow,
+    FailureRow,
     InvalidReport,
     Lease,
     NewCampaign,
@@ -39,12 +40,14 @@ from service.storage.records import (
     TrialCounts,
     TrialRow,
     UnknownJob,
+    failure_retries,
 )
 from service.storage.schema import create_schema
 from service.storage.tables import (
     AgentModel,
     CampaignModel,
     Database,
+    ExecutionFailureModel,
     ExecutionModel,
     LeaseModel,
     TrialModel,
@@ -146,6 +149,20 @@ _COMPLETE_TRIAL = (
             updated_at=bindparam("b_now"))
 )
 
+_FAILURES = ExecutionFailureModel.__table__
+_INSERT_FAILURE = insert(_FAILURES)
+
+_JOB_FAILED_INDICES = select(_FAILURES.c.exec_index).where(
+    _FAILURES.c.job_id == bindparam("job_id")
+)
+"""Indices that failed under one job: settled for its lease (re-run under another)."""
+
+_REQUEUE_LEASED = (
+    update(_TRIALS)
+    .where(_TRIALS.c.id == bindparam("b_trial_id"), _TRIALS.c.state == "leased")
+    .values(state="queued", updated_at=bindparam("b_now"))
+)
+
 _END_TRIAL_LEASES = (
     update(_LEASES)
     .where(_LEASES.c.trial_id == bindparam("b_trial_id"), _LEASES.c.active.is_(True))
@@ -197,7 +214,7 @@ def _trial_row(m: TrialModel | Any, executions_recorded: int) -> TrialRow:
         dropped=bool(m.dropped), executions_recorded=int(executions_recorded),
         created_at=m.created_at, updated_at=m.updated_at, completed_at=m.completed_at,
         executions_target=m.executions_target, racing=bool(m.racing),
-        proposal_ei=m.proposal_ei,
+        proposal_ei=m.proposal_ei, failed=bool(m.failed),
     )
 
 
@@ -212,6 +229,20 @@ def _execution_row(m: ExecutionModel) -> ExecutionRow:
         agent=m.agent, job_id=m.job_id, started_at=m.started_at,
         finished_at=m.finished_at, recorded_at=m.recorded_at,
     )
+
+
+def _failure_rows(rows: Iterable[Any]) -> list[FailureRow]:
+    """Failure rows (Core rows ordered by trial, index, id), numbered per (trial, index)."""
+    out: list[FailureRow] = []
+    seen: dict[tuple[int, int], int] = {}
+    for r in rows:
+        key = (r.trial_id, r.exec_index)
+        seen[key] = seen.get(key, 0) + 1
+        out.append(FailureRow(
+            id=r.id, trial_id=r.trial_id, index=r.exec_index, attempt=seen[key], code=r.code,
+            reason=r.reason, output_tail=r.output_tail or "", agent=r.agent, job_id=r.job_id,
+            started_at=r.started_at, finished_at=r.finished_at, recorded_at=r.recorded_at))
+    return out
 
 
 def _agent_row(m: AgentModel) -> AgentRow:
@@ -523,7 +554,8 @@ class SqlStore(Store):
         ids = None if campaign_ids is None else list(campaign_ids)
         by_state = (
             select(TrialModel.campaign_id, TrialModel.state, func.count(),
-                   func.sum(case((TrialModel.dropped.is_(True), 1), else_=0)))
+                   func.sum(case((TrialModel.dropped.is_(True), 1), else_=0)),
+                   func.sum(case((TrialModel.failed.is_(True), 1), else_=0)))
             .group_by(TrialModel.campaign_id, TrialModel.state)
         )
         execs = (
@@ -540,11 +572,12 @@ class SqlStore(Store):
                 ids = list(s.scalars(select(CampaignModel.id)))
             for cid in ids:
                 acc[cid] = {}
-            for cid, state, n, dropped in s.execute(by_state):
+            for cid, state, n, dropped, failed in s.execute(by_state):
                 d = acc.setdefault(cid, {})
                 d[state] = int(n)
                 if state == "completed":
                     d["dropped"] = int(dropped or 0)
+                    d["failed"] = int(failed or 0)
             for cid, n in s.execute(execs):
                 acc.setdefault(cid, {})["executions"] = int(n)
         return {cid: TrialCounts(**d) for cid, d in acc.items()}
@@ -907,32 +940,8 @@ class SqlStore(Store):
 
         def tx() -> RecordResult:
             with self.db.write() as s:
-                # One read: the trial (locked first: lock order campaign -> trial -> lease;
-                # every change to a lease happens under its trial's lock, so the lease read
-                # with it is current), its campaign and the job's lease.
-                found = s.execute(_REPORT_LOCK, {"job_id": job_id, "trial_id": trial_id}).first()
-                lease = found[2] if found is not None else s.get(LeaseModel, job_id)
-                if lease is None:
-                    raise UnknownJob(f"unknown job {job_id!r}")
-                if found is None or lease.trial_id != trial_id:
-                    raise InvalidReport(
-                        f"job {job_id} is for trial {lease.trial_id}, not trial {trial_id}"
-                    )
-                if lease.agent != agent:
-                    raise InvalidReport(
-                        f"job {job_id} was leased to agent {lease.agent!r}, not {agent!r}"
-                    )
-                trial, campaign, _ = found
-                n_exec = _target(trial, campaign)
-                if not 0 <= index < n_exec:
-                    raise InvalidReport(
-                        f"execution index {index} is out of range for trial {trial_id} "
-                        f"(0..{n_exec - 1})"
-                    )
-                if index not in lease.executions:
-                    raise InvalidReport(
-                        f"job {job_id} covers executions {sorted(lease.executions)}, not {index}"
-                    )
+                trial, campaign, lease, n_exec = self._report_target(
+                    s, job_id, trial_id, index, agent)
                 done = self._recorded_indices(s, trial_id)
                 if index in done:
                     return "duplicate"
@@ -943,12 +952,7 @@ class SqlStore(Store):
                 })
                 done.add(index)
                 if lease.active:
-                    if set(lease.executions) <= done:
-                        s.execute(_END_LEASE_DONE, {"b_job_id": job_id, "b_now": now})
-                    elif extend_lease_seconds is not None:
-                        expires = now + timedelta(seconds=extend_lease_seconds)
-                        if expires > lease.expires_at:
-                            s.execute(_EXTEND_LEASE, {"b_job_id": job_id, "b_expires_at": expires})
+                    self._settle_lease(s, lease, trial, done, now, extend_lease_seconds)
                 if len(done) >= n_exec and trial.state not in ("completed", "cancelled"):
                     self._complete_trial(s, trial_id, campaign.objective, now)
                 return "recorded"
@@ -961,6 +965,178 @@ class SqlStore(Store):
             if _is_duplicate_execution(exc):
                 return "duplicate"
             raise
+
+    @staticmethod
+    def _report_target(s: Session, job_id: str, trial_id: int, index: int, agent: str
+                       ) -> tuple[TrialModel, CampaignModel, LeaseModel, int]:
+        """The trial (locked), campaign and lease a report of (job, trial, index) from
+        ``agent`` belongs to, and the trial's execution count; UnknownJob / InvalidReport
+        when it cannot belong to its job."""
+        # One read: the trial (locked first: lock order campaign -> trial -> lease; every
+        # change to a lease happens under its trial's lock, so the lease read with it is
+        # current), its campaign and the job's lease.
+        found = s.execute(_REPORT_LOCK, {"job_id": job_id, "trial_id": trial_id}).first()
+        lease = found[2] if found is not None else s.get(LeaseModel, job_id)
+        if lease is None:
+            raise UnknownJob(f"unknown job {job_id!r}")
+        if found is None or lease.trial_id != trial_id:
+            raise InvalidReport(
+                f"job {job_id} is for trial {lease.trial_id}, not trial {trial_id}"
+            )
+        if lease.agent != agent:
+            raise InvalidReport(
+                f"job {job_id} was leased to agent {lease.agent!r}, not {agent!r}"
+            )
+        trial, campaign, _ = found
+        n_exec = _target(trial, campaign)
+        if not 0 <= index < n_exec:
+            raise InvalidReport(
+                f"execution index {index} is out of range for trial {trial_id} "
+                f"(0..{n_exec - 1})"
+            )
+        if index not in lease.executions:
+            raise InvalidReport(
+                f"job {job_id} covers executions {sorted(lease.executions)}, not {index}"
+            )
+        return trial, campaign, lease, n_exec
+
+    @staticmethod
+    def _settle_lease(s: Session, lease: LeaseModel, trial: TrialModel, done: set[int],
+                      now: datetime, extend_lease_seconds: float | None) -> None:
+        """After a report under active ``lease``: end it when each of its indices is recorded
+        or failed under it (a trial still missing executions then goes back to the queue: its
+        failed indices are re-run under a new lease), else extend it (a report is a
+        heartbeat)."""
+        todo = set(lease.executions) - done
+        if todo:
+            todo -= set(s.scalars(_JOB_FAILED_INDICES, {"job_id": lease.id}))
+        if not todo:
+            s.execute(_END_LEASE_DONE, {"b_job_id": lease.id, "b_now": now})
+            if not set(lease.executions) <= done:
+                s.execute(_REQUEUE_LEASED, {"b_trial_id": trial.id, "b_now": now},
+                          execution_options={"synchronize_session": False})
+                log.info("lease %s of trial %s done with failed executions; they are queued "
+                         "again", lease.id, trial.id)
+        elif extend_lease_seconds is not None:
+            expires = now + timedelta(seconds=extend_lease_seconds)
+            if expires > lease.expires_at:
+                s.execute(_EXTEND_LEASE, {"b_job_id": lease.id, "b_expires_at": expires})
+
+    def record_failure(
+        self,
+        job_id: str,
+        trial_id: int,
+        index: int,
+        code: str,
+        reason: str,
+        output_tail: str,
+        agent: str,
+        started_at: datetime | None = None,
+        finished_at: datetime | None = None,
+        *,
+        now: datetime | None = None,
+        extend_lease_seconds: float | None = None,
+    ) -> RecordResult:
+        now = self._now(now)
+
+        def tx() -> RecordResult:
+            with self.db.write() as s:
+                trial, campaign, lease, _ = self._report_target(
+                    s, job_id, trial_id, index, agent)
+                if index in self._recorded_indices(s, trial_id):
+                    return "duplicate"  # that execution succeeded (here or elsewhere)
+                attempts = list(s.scalars(
+                    select(_FAILURES.c.job_id)
+                    .where(_FAILURES.c.trial_id == trial_id, _FAILURES.c.exec_index == index)
+                ))
+                if job_id in attempts:
+                    return "duplicate"  # a retry of this failure report
+                s.execute(_INSERT_FAILURE, {
+                    "trial_id": trial_id, "exec_index": index, "code": code, "reason": reason,
+                    "output_tail": output_tail, "agent": agent, "job_id": job_id,
+                    "started_at": started_at, "finished_at": finished_at, "recorded_at": now,
+                })
+                if trial.state in ("completed", "cancelled"):
+                    return "recorded"  # stored for the record; it changes nothing
+                if len(attempts) + 1 > failure_retries(campaign.options):
+                    self._fail_trial(s, trial_id, now)
+                    log.info("trial %s failed: execution %s failed %d times (last: %s: %s)",
+                             trial_id, index, len(attempts) + 1, code, reason)
+                elif lease.active:
+                    self._settle_lease(s, lease, trial, self._recorded_indices(s, trial_id),
+                                       now, extend_lease_seconds)
+                return "recorded"
+
+        try:
+            return self._retry(tx)
+        except IntegrityError as exc:
+            if "uq_execution_failure_job_index" in str(exc.orig) or (
+                    "execution_failures.job_id" in str(exc.orig)):
+                return "duplicate"
+            raise
+
+    @staticmethod
+    def _fail_trial(s: Session, trial_id: int, now: datetime) -> None:
+        """Drop a trial by the failure rule: completed, dropped and failed, no metric defined
+        (none is made up), its leases ended (the caller holds the trial's lock)."""
+        s.execute(
+            update(_TRIALS).where(_TRIALS.c.id == trial_id)
+            .values(state="completed", dropped=True, failed=True, racing=False,
+                    metrics=_trial_metrics(None), objective_value=None, completed_at=now,
+                    updated_at=now),
+            execution_options={"synchronize_session": False},
+        )
+        s.execute(
+            update(_LEASES)
+            .where(_LEASES.c.trial_id == trial_id, _LEASES.c.active.is_(True))
+            .values(active=False, ended_at=now, end_reason="failed"),
+            execution_options={"synchronize_session": False},
+        )
+
+    def renew_lease(self, job_id: str, agent: str, *, lease_seconds: float,
+                    now: datetime | None = None) -> tuple[bool, datetime]:
+        now = self._now(now)
+
+        def tx() -> tuple[bool, datetime]:
+            with self.db.write() as s:
+                head = s.get(LeaseModel, job_id)
+                if head is None:
+                    raise UnknownJob(f"unknown job {job_id!r}")
+                # Lock order trial -> lease, as every writer.
+                self._lock_trial(s, head.trial_id)
+                lease = s.scalar(
+                    select(LeaseModel).where(LeaseModel.id == job_id).with_for_update())
+                assert lease is not None
+                if lease.agent != agent:
+                    raise InvalidReport(
+                        f"job {job_id} was leased to agent {lease.agent!r}, not {agent!r}")
+                if lease.active:
+                    expires = now + timedelta(seconds=lease_seconds)
+                    if expires > lease.expires_at:
+                        lease.expires_at = expires
+                return bool(lease.active), lease.expires_at
+
+        return self._retry(tx)
+
+    def list_failures(self, trial_id: int) -> list[FailureRow]:
+        with self.db.read() as s:
+            if s.get(TrialModel, trial_id) is None:
+                raise NotFound(f"trial {trial_id} not found")
+            return _failure_rows(s.execute(
+                select(_FAILURES).where(_FAILURES.c.trial_id == trial_id)
+                .order_by(_FAILURES.c.exec_index, _FAILURES.c.id)))
+
+    def list_campaign_failures(self, campaign_id: int) -> list[FailureRow]:
+        q = (
+            select(_FAILURES)
+            .join(TrialModel, TrialModel.id == _FAILURES.c.trial_id)
+            .where(TrialModel.campaign_id == campaign_id)
+            .order_by(_FAILURES.c.trial_id, _FAILURES.c.exec_index, _FAILURES.c.id)
+        )
+        with self.db.read() as s:
+            if s.get(CampaignModel, campaign_id) is None:
+                raise NotFound(f"campaign {campaign_id} not found")
+            return _failure_rows(s.execute(q))
 
     @staticmethod
     def _complete_trial(s: Session, trial_id: int, objective: str, now: datetime) -> None:

@@ -10,6 +10,9 @@ Tables
                 params, state (queued -> leased -> completed, or cancelled), trial means.
 ``executions``  one row per reported execution; UNIQUE(trial_id, exec_index) is what makes a
                 repeated or late report idempotent.
+``execution_failures``  one row per failed attempt of an execution (code, one-line reason,
+                the program's output tail); UNIQUE(job_id, exec_index) makes a repeated
+                failure report idempotent. Never metrics: a failed attempt has none.
 ``agents``      robot agents seen by the server, with their capabilities.
 ``leases``      one row per job handed to an agent: which execution indices it covers, until when.
 
@@ -189,6 +192,8 @@ class TrialModel(Base):
     #: expected improvement / |best| when the strategy proposed this θ (the stop rule's
     #: evidence; None: not a model proposal, or the campaign has no stop rule)
     proposal_ei: Mapped[float | None] = mapped_column(Float, default=None)
+    #: dropped because an execution index kept failing (the campaign's failure rule)
+    failed: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
 
 
 class ExecutionModel(Base):
@@ -203,6 +208,29 @@ class ExecutionModel(Base):
     metrics: Mapped[dict[str, Any]] = mapped_column(JSON)
     agent: Mapped[str] = mapped_column(String(200))
     job_id: Mapped[str | None] = mapped_column(String(64), default=None)
+    started_at: Mapped[datetime | None] = mapped_column(UTCDateTime, default=None)
+    finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime, default=None)
+    recorded_at: Mapped[datetime] = mapped_column(UTCDateTime)
+
+
+class ExecutionFailureModel(Base):
+    __tablename__ = "execution_failures"
+    __table_args__ = (
+        UniqueConstraint("job_id", "exec_index", name="uq_execution_failure_job_index"),
+        Index("ix_execution_failures_trial", "trial_id", "exec_index"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    trial_id: Mapped[int] = mapped_column(ForeignKey("trials.id", ondelete="CASCADE"))
+    index: Mapped[int] = mapped_column("exec_index", Integer)
+    #: robot_agent.contract.messages.FAILURE_CODES
+    code: Mapped[str] = mapped_column(String(32))
+    #: one line, at most MAX_REASON_CHARS characters
+    reason: Mapped[str] = mapped_column(Text)
+    #: the end of the program's stdout/stderr, at most TAIL_BYTES bytes of UTF-8
+    output_tail: Mapped[str] = mapped_column(Text, default="")
+    agent: Mapped[str] = mapped_column(String(200))
+    job_id: Mapped[str] = mapped_column(String(64))
     started_at: Mapped[datetime | None] = mapped_column(UTCDateTime, default=None)
     finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime, default=None)
     recorded_at: Mapped[datetime] = mapped_column(UTCDateTime)
