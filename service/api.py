@@ -60,7 +60,7 @@ from service.engine import (
 from service.http_guard import RequestGuard
 from service.pages import install_pages
 from service.settings import Settings, get_settings
-from service.storage import ExecutionRow, SqlStore, Store, TrialRow
+from service.storage import ExecutionRow, FailureRow, SqlStore, Store, TrialRow
 from tuner.registry import SYSTEMS, SystemSpec
 
 log = logging.getLogger(__name__)
@@ -84,6 +84,8 @@ class ProgressOut(BaseModel):
     trials_leased: int
     executions_recorded: int
     executions_total: int
+    #: trials dropped by the failure rule (an execution kept failing; in trials_dropped too)
+    trials_failed: int = 0
 
 
 class BestOut(BaseModel):
@@ -173,6 +175,29 @@ class TrialOut(BaseModel):
     created_at: datetime
     updated_at: datetime
     completed_at: datetime | None
+    #: dropped by the failure rule: an execution failed more often than the campaign allows
+    #: (``GET .../failures`` says why); then no metric is defined
+    failed: bool = False
+
+
+class FailureOut(BaseModel):
+    """One failed attempt of an execution: no metrics, the agent's code and reason."""
+
+    index: int
+    trial_id: int
+    #: 1 for the index's first failure, 2 for its re-run's, ...
+    attempt: int
+    #: robot_agent.contract.messages.FAILURE_CODES (exit, timeout, output, ...)
+    code: str
+    #: one line
+    reason: str
+    #: the end of the program's stdout/stderr (≤ 2048 bytes)
+    output_tail: str
+    agent: str
+    job_id: str
+    started_at: datetime | None
+    finished_at: datetime | None
+    recorded_at: datetime
 
 
 class ExecutionOut(BaseModel):
@@ -250,7 +275,7 @@ def _campaign_out(view: CampaignView) -> CampaignOut:
             trials_completed=p.trials_completed, budget=p.budget, fraction=p.fraction,
             trials_dropped=p.trials_dropped, trials_queued=p.trials_queued,
             trials_leased=p.trials_leased, executions_recorded=p.executions_recorded,
-            executions_total=p.executions_total,
+            executions_total=p.executions_total, trials_failed=p.trials_failed,
         ),
         best=_best_out(b), kind=c.kind, parent_id=c.parent_id,
         baseline=_best_out(view.baseline), improvement=view.improvement,
@@ -306,9 +331,11 @@ def _report_json(data: dict[str, Any]) -> Response:
 # Python and letting FastAPI validate them again, which matters for 1,000-trial lists.
 _TRIALS = TypeAdapter(list[TrialOut])
 _EXECUTIONS = TypeAdapter(list[ExecutionOut])
+_FAILURES = TypeAdapter(list[FailureOut])
 
 
-def _json(adapter: TypeAdapter[Any], rows: Sequence[TrialRow] | Sequence[ExecutionRow]) -> Response:
+def _json(adapter: TypeAdapter[Any],
+          rows: Sequence[TrialRow] | Sequence[ExecutionRow] | Sequence[FailureRow]) -> Response:
     models = adapter.validate_python(rows, from_attributes=True)
     return Response(adapter.dump_json(models), media_type="application/json")
 
@@ -611,6 +638,14 @@ def create_app(
     def list_executions(campaign_id: CampaignId, trial_id: TrialId) -> Response:
         """Executions recorded for a trial, by index."""
         return _json(_EXECUTIONS, eng.list_executions(campaign_id, trial_id))
+
+    @app.get("/api/campaigns/{campaign_id}/trials/{trial_id}/failures",
+             response_model=list[FailureOut], tags=["campaigns"], dependencies=reading,
+             responses={**_READ_ERRORS, **_errors(404)})
+    def list_failures(campaign_id: CampaignId, trial_id: TrialId) -> Response:
+        """Failed attempts of a trial's executions (code, one-line reason, output tail), by
+        index then attempt; a failed execution has no metrics and is not in /executions."""
+        return _json(_FAILURES, eng.list_failures(campaign_id, trial_id))
 
     @app.post("/api/campaigns/{campaign_id}/validate", dependencies=mutating,
               response_model=ValidationOut, tags=["validation"],

@@ -53,7 +53,14 @@ from service.engine import (
     NotFound,
     ValidationView,
 )
-from service.storage import ACTIVE_STATUSES, VALIDATION, CampaignRow, ExecutionRow, TrialRow
+from service.storage import (
+    ACTIVE_STATUSES,
+    VALIDATION,
+    CampaignRow,
+    ExecutionRow,
+    FailureRow,
+    TrialRow,
+)
 from tuner import analysis, importance, objectives, params_file
 from tuner.registry import SYSTEMS
 from tuner.strategies import STRATEGY_NAMES
@@ -871,8 +878,9 @@ def campaign_report(
     # Everything the report depends on, in a few cheap queries: while none of it changes (a
     # finished campaign, a page polling between two reports), the report is not rebuilt.
     p = view.progress
+    failures = engine.store.list_campaign_failures(c.id)
     key = (id(engine.store), c.id, c.status, c.updated_at, p.trials_completed, p.trials_queued,
-           p.trials_leased, p.trials_dropped, p.executions_recorded,
+           p.trials_leased, p.trials_dropped, p.executions_recorded, len(failures),
            None if view.best is None else view.best.trial_id,
            None if validation is None else (validation.validation.id, validation.status,
                                             validation.executions_recorded),
@@ -883,7 +891,7 @@ def campaign_report(
             _REPORTS.move_to_end(key)
     if hit is not None:
         return _fresh(hit)
-    data = _build_campaign_report(engine, view, validation, resamples)
+    data = _build_campaign_report(engine, view, validation, resamples, failures)
     with _CACHE_LOCK:
         _REPORTS[key] = data
         while len(_REPORTS) > _CACHE_SIZE:
@@ -901,7 +909,8 @@ def _fresh(data: dict[str, Any]) -> dict[str, Any]:
 
 
 def _build_campaign_report(
-    engine: Engine, view: CampaignView, validation: ValidationView | None, resamples: int
+    engine: Engine, view: CampaignView, validation: ValidationView | None, resamples: int,
+    failures: Sequence[FailureRow] = (),
 ) -> dict[str, Any]:
     c = view.campaign
     trials = engine.list_trials(c.id)
@@ -977,6 +986,7 @@ def _build_campaign_report(
             validation is None or validation.status in ("cancelled", "failed")),
         "cancelled": c.status == "cancelled", "failed": c.status == "failed",
         "has_error": bool(c.error),
+        "has_failures": bool(failures),
     }
     return json_safe({
         "kind": "campaign",
@@ -987,7 +997,8 @@ def _build_campaign_report(
             "metrics": best.metrics,
         },
         "params": rows,
-        "trials_table": trials_table(c, trials, space),
+        "trials_table": trials_table(c, trials, space, failures),
+        "failures": failure_rows(failures, {t.id: t.seq for t in trials}),
         "tau": None if an is None else an.taus,
         "validation": _validation_out(validation),
         "display": display,
@@ -1017,8 +1028,9 @@ def _campaign_raw(view: CampaignView) -> dict[str, Any]:
             "trials_completed": p.trials_completed, "budget": p.budget, "fraction": p.fraction,
             "trials_dropped": p.trials_dropped, "trials_queued": p.trials_queued,
             "trials_leased": p.trials_leased, "executions_recorded": p.executions_recorded,
-            "executions_total": p.executions_total,
+            "executions_total": p.executions_total, "trials_failed": p.trials_failed,
         },
+        "failure_retries": c.failure_retries,
     }
 
 
@@ -1030,6 +1042,7 @@ def _progress_display(view: CampaignView) -> dict[str, str]:
         "progress.executions": f"{p.executions_recorded} / {p.executions_total}",
         "progress.queued": str(p.trials_queued), "progress.leased": str(p.trials_leased),
         "progress.dropped": str(p.trials_dropped),
+        "progress.failed": str(p.trials_failed),
     }
 
 
@@ -1347,12 +1360,30 @@ DROP_REASON = "an execution had no observations (SOL, AOL undefined; paper Sec. 
 
 
 def trial_status(t: TrialRow) -> str:
-    """``dropped`` for a completed, dropped trial, else the trial's state."""
+    """``failed`` for a trial dropped by the failure rule, ``dropped`` for another completed,
+    dropped trial, else the trial's state."""
+    if t.state == "completed" and t.failed:
+        return "failed"
     return "dropped" if t.state == "completed" and t.dropped else t.state
 
 
+def failure_text(f: FailureRow) -> str:
+    """One line naming a failed attempt: ``execution 2 (attempt 1): exit: <reason>``."""
+    return f"execution {f.index} (attempt {f.attempt}): {f.code}: {f.reason}"
+
+
+def failure_rows(failures: Sequence[FailureRow], seqs: Mapping[int, int]) -> list[dict[str, Any]]:
+    """Failed attempts as the pages list them (text only; the templates escape it)."""
+    return [{
+        "trial_id": f.trial_id, "seq": seqs.get(f.trial_id), "index": f.index,
+        "attempt": f.attempt, "code": f.code, "reason": f.reason, "tail": f.output_tail,
+        "agent": f.agent, "started_at": fmt_time(f.started_at),
+        "finished_at": fmt_time(f.finished_at), "recorded_at": fmt_time(f.recorded_at),
+    } for f in failures]
+
+
 def trials_table(c: CampaignRow, trials: Sequence[TrialRow],
-                 space: ParamSpace) -> dict[str, Any]:
+                 space: ParamSpace, failures: Sequence[FailureRow] = ()) -> dict[str, Any]:
     """Every trial of a campaign as the trials table shows it (report.js sorts, filters and
     pages it in the browser): ``columns`` ``[{key, label, num}]`` and ``rows``, one list of
     raw values per trial in column order (the first is the trial id, for links)."""
@@ -1366,14 +1397,17 @@ def trials_table(c: CampaignRow, trials: Sequence[TrialRow],
     columns += [{"key": "n_obs", "label": "observations per execution", "num": True},
                 {"key": "executions", "label": "executions", "num": True},
                 {"key": "note", "label": "dropped because", "num": False}]
+    last_failure = {f.trial_id: failure_text(f) for f in failures}  # the latest per trial
     rows = []
     for t in sorted(trials, key=lambda t: t.seq):
         status = trial_status(t)
+        note = (DROP_REASON if status == "dropped" else
+                last_failure.get(t.id, "") if status == "failed" else "")
         rows.append([
             t.id, t.seq, status, *(_short(t.params.get(s.name)) for s in space.specs),
             *(_short(_finite(t.metrics.get(f))) for f in METRIC_COLUMNS),
             _short(_finite(t.metrics.get("n_obs"))),
-            t.executions_recorded, DROP_REASON if status == "dropped" else "",
+            t.executions_recorded, note,
         ])
     return {"columns": columns, "rows": rows, "executions_per_trial": c.executions_per_trial}
 
@@ -1382,6 +1416,7 @@ def trial_report(engine: Engine, campaign_id: int, trial_id: int) -> dict[str, A
     """Everything ``/campaigns/{id}/trials/{trial_id}`` shows: the trial's θ (physical, with
     units), its means and each execution. NotFound if the trial is not the campaign's."""
     executions = engine.list_executions(campaign_id, trial_id)
+    failures = engine.list_failures(campaign_id, trial_id)
     c = engine.store.get_campaign(campaign_id)
     t = engine.store.get_trial(trial_id)
     space = SYSTEMS.get(c.system).space
@@ -1393,6 +1428,12 @@ def trial_report(engine: Engine, campaign_id: int, trial_id: int) -> dict[str, A
                   f"{', '.join(str(i) for i in empty) or '?'} had no observations, so SOL "
                   "and AOL are undefined (paper Sec. IV-D); the trial is left out of the "
                   "ranking analyses and cannot be the best.")
+    elif status == "failed":
+        last = failures[-1] if failures else None
+        reason = ("Failed: " + (failure_text(last) if last else "an execution kept failing")
+                  + f". The campaign re-runs a failed execution {c.failure_retries} time"
+                  + ("s" if c.failure_retries != 1 else "") + " before it drops the trial; "
+                  "no metric was made up, and the tuner was told it as a dropped trial.")
     display = {
         "campaign": f"Campaign {c.id}: {c.name}", "label": _label(c), "seq": str(t.seq),
         "status": status, "objective": c.objective.upper(),
@@ -1420,15 +1461,18 @@ def trial_report(engine: Engine, campaign_id: int, trial_id: int) -> dict[str, A
         "trial": {"id": t.id, "seq": t.seq, "state": t.state, "status": status,
                   "theta": t.theta, "params": t.params, "metrics": t.metrics,
                   "objective_value": t.objective_value, "dropped": t.dropped,
-                  "executions_recorded": t.executions_recorded},
+                  "failed": t.failed, "executions_recorded": t.executions_recorded},
         "params": rows, "metrics": metrics, "executions": execs, "units": UNITS,
+        "failures": failure_rows(failures, {t.id: t.seq}),
         "display": display,
-        "flags": {"live": live, "dropped": status == "dropped",
-                  "has_executions": bool(execs), "no_executions": not execs},
+        "flags": {"live": live, "dropped": status in ("dropped", "failed"),
+                  "has_executions": bool(execs), "no_executions": not execs,
+                  "has_failures": bool(failures)},
         "figures": {},
         "urls": {"page": f"/campaigns/{c.id}/trials/{t.id}", "campaign": f"/campaigns/{c.id}",
                  "api": f"/api/campaigns/{c.id}/trials/{t.id}/report",
-                 "rest": f"/api/campaigns/{c.id}/trials/{t.id}/executions"},
+                 "rest": f"/api/campaigns/{c.id}/trials/{t.id}/executions",
+                 "failures": f"/api/campaigns/{c.id}/trials/{t.id}/failures"},
         "generated_at": datetime.now(UTC),
     })
 

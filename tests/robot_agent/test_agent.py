@@ -279,20 +279,69 @@ def test_stop_finishes_the_current_execution_only() -> None:
     assert run.agent.stats.executions == 1 and backend.closed
 
 
-def test_a_failing_backend_stops_the_agent() -> None:
+def test_a_raising_backend_is_reported_as_internal_and_the_agent_keeps_serving() -> None:
     class Broken(TrivialBackend):
         def run_execution(self, *args, **kwargs):
-            raise RuntimeError("e-stop pressed")
+            raise RuntimeError("e-stop pressed\nsecond line")
+
+    port = free_port()
+    server = ScriptedServer(port, job_once(a_job([0, 1])), ack)
+    try:
+        run = Running(Agent(Broken(), options(port)))
+        assert wait_for(lambda: len(server.reports) >= 2 and len(server.pulls) >= 3)
+        run.stop()  # it is still alive: it pulled again after both failures
+    finally:
+        server.close()
+    assert [r.index for r in server.reports] == [0, 1]
+    for r in server.reports:
+        assert r.metrics is None and r.failure is not None
+        assert r.failure.code == "internal"
+        assert r.failure.reason == "RuntimeError: e-stop pressed second line"
+        assert "Traceback" in r.failure.output_tail and "e-stop" in r.failure.output_tail
+    assert run.agent.stats.failures == 2 and run.agent.stats.recorded == 2
+
+
+def test_an_execution_failure_travels_with_its_code_reason_and_tail() -> None:
+    from robot_agent.backends import ExecutionFailed
+
+    class Failing(TrivialBackend):
+        def run_execution(self, params, theta, seed, *, system, context):
+            if seed == 101:  # execution 1 only
+                raise ExecutionFailed("the command exited with status 3",
+                                      "x" * 5000 + "\x00last words\n", code="exit")
+            return super().run_execution(params, theta, seed, system=system, context=context)
+
+    port = free_port()
+    server = ScriptedServer(port, job_once(a_job([0, 1, 2])), ack)
+    try:
+        run = Running(Agent(Failing(), options(port)))
+        assert wait_for(lambda: len(server.reports) >= 3)
+        run.stop()
+    finally:
+        server.close()
+    ok0, failed, ok2 = server.reports
+    assert ok0.metrics is not None and ok2.metrics is not None and ok0.failure is None
+    assert failed.metrics is None and failed.failure.code == "exit"
+    assert failed.failure.reason == "the command exited with status 3"
+    tail = failed.failure.output_tail
+    assert tail.endswith("\ufffdlast words\n") and len(tail.encode()) <= wire.TAIL_BYTES
+
+
+def test_metrics_outside_the_contract_are_a_metrics_failure_not_a_crash() -> None:
+    class Negative(TrivialBackend):
+        def run_execution(self, *args, **kwargs):
+            return {"sse": 0.1, "ape": -1.0, "sol": 1.0, "aol": 0.01, "n_obs": 100}
 
     port = free_port()
     server = ScriptedServer(port, job_once(a_job([0])), ack)
     try:
-        run = Running(Agent(Broken(), options(port)))
-        run.thread.join(5)
+        run = Running(Agent(Negative(), options(port)))
+        assert wait_for(lambda: len(server.reports) >= 1 and len(server.pulls) >= 2)
+        run.stop()
     finally:
         server.close()
-    assert isinstance(run.error, AgentError) and "e-stop" in str(run.error)
-    assert server.reports == []
+    (r,) = server.reports
+    assert r.failure is not None and r.failure.code == "metrics" and "ape" in r.failure.reason
 
 
 def test_connect_timeout() -> None:
@@ -498,19 +547,3 @@ def test_agent_process_stops_cleanly_on_signals(
     assert f"received {sig.name}" in text and "agent proc-1 stopped" in text
     assert "Traceback" not in text
     assert wait_for(lambda: not {a.name: a for a in store.list_agents()}["proc-1"].online)
-
-
-def test_metrics_the_contract_cannot_carry_stop_the_agent() -> None:
-    class Garbage(TrivialBackend):
-        def run_execution(self, *args, **kwargs):
-            return {"ape": 1.0, "sol": 2.0, "n_obs": -3}
-
-    port = free_port()
-    server = ScriptedServer(port, job_once(a_job([0])), ack)
-    try:
-        run = Running(Agent(Garbage(), options(port)))
-        run.thread.join(5)
-    finally:
-        server.close()
-    assert isinstance(run.error, AgentError) and "n_obs" in str(run.error)
-    assert server.reports == []
