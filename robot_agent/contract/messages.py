@@ -482,19 +482,18 @@ _TAIL_BAD = re.compile(r"[\x00-\x08\x0b\x0c\x0e-\x1f\x7f]")
 
 
 def one_line(text: str, limit: int = MAX_REASON_CHARS) -> str:
-    """``text`` as a failure reason: whitespace runs (newlines included) as one space, other
-    control characters dropped, at most ``limit`` characters; never empty."""
-    line = " ".join(_REASON_BAD.sub(" ", str(text)).split())[:limit]
+    """``text`` as a failure reason: control characters and whitespace runs (newlines
+    included) as one space, at most ``limit`` characters; never empty."""
+    plain = str(text).encode("utf-8", errors="replace").decode("utf-8")
+    line = " ".join(_REASON_BAD.sub(" ", plain).split())[:limit]
     return line or "no reason given"
 
 
 def clip_tail(text: str, limit: int = TAIL_BYTES) -> str:
     """The last ``limit`` bytes (UTF-8) of ``text`` on character boundaries, with control
     characters other than tab/newline/CR shown as U+FFFD (a database cannot store NUL)."""
-    clean = _TAIL_BAD.sub("\ufffd", str(text))
-    data = clean.encode("utf-8", errors="replace")
-    if len(data) <= limit:
-        return clean
+    # A lone surrogate (a file name read with surrogateescape) cannot travel: '?' instead.
+    data = _TAIL_BAD.sub("\ufffd", str(text)).encode("utf-8", errors="replace")
     return data[-limit:].decode("utf-8", errors="ignore")
 
 

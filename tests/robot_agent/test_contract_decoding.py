@@ -341,3 +341,84 @@ def test_fuzz_near_valid_messages(data: bytes) -> None:
 @given(st.lists(st.sampled_from(list('[]{}",:1ea\\ ') + ["NaN", "true", "\\ud800"]), max_size=200))
 def test_fuzz_json_like_noise(tokens: list[str]) -> None:
     _only_protocol_errors("".join(tokens))
+
+
+# -- failed executions and lease renewal ------------------------------------------------------
+
+
+def _failure_obj(**failure: Any) -> dict[str, Any]:
+    obj = _result_obj()
+    del obj["metrics"]
+    obj["failure"] = {"code": "timeout", "reason": "did not finish within 600 s",
+                      "output_tail": "step 41\nstep 42\n", **failure}
+    return obj
+
+
+def test_a_failure_decodes_without_metrics() -> None:
+    r = wire.decode_execution_result(json.dumps(_failure_obj()))
+    assert r.failed and r.metrics is None and r.failure.code == "timeout"
+    assert r.failure.output_tail == "step 41\nstep 42\n"
+    # It round-trips, and a v1 result with metrics still decodes as before.
+    assert wire.decode_execution_result(wire.encode(r)) == r
+    assert not wire.decode_execution_result(json.dumps(_result_obj())).failed
+
+
+@pytest.mark.parametrize("failure, code", [
+    ({"code": "gremlins"}, "malformed"),
+    ({"code": None}, "malformed"),
+    ({"reason": 42}, "malformed"),
+    ({"reason": "two\nlines"}, "invalid"),
+    ({"reason": "tab\there"}, "invalid"),
+    ({"reason": "x" * (wire.MAX_REASON_CHARS + 1)}, "invalid"),
+    ({"reason": " "}, "invalid"),
+    ({"output_tail": "y" * (wire.TAIL_BYTES + 1)}, "invalid"),
+    ({"output_tail": "\u20ac" * (wire.TAIL_BYTES // 3 + 1)}, "invalid"),  # bytes, not chars
+    ({"output_tail": "bell\x07"}, "invalid"),
+    ({"output_tail": ["a"]}, "malformed"),
+])
+def test_bad_failures_are_refused(failure: dict, code: str) -> None:
+    with pytest.raises(wire.ProtocolError) as info:
+        wire.decode_execution_result(json.dumps(_failure_obj(**failure)))
+    assert info.value.code == code and not wire.RETRYABLE[code]
+
+
+def test_exactly_one_of_metrics_and_failure() -> None:
+    both = {**_failure_obj(), "metrics": _result_obj()["metrics"]}
+    neither = {k: v for k, v in _result_obj().items() if k != "metrics"}
+    for obj in (both, neither, {**_result_obj(), "failure": None, "metrics": None}):
+        with pytest.raises(wire.ProtocolError) as info:
+            wire.decode_execution_result(json.dumps(obj))
+        assert info.value.code == "invalid" and "exactly one" in info.value.message
+
+
+def test_one_line_and_clip_tail_make_any_text_fit() -> None:
+    assert wire.one_line("a\n\tb\x00c" + "z" * 900) == "a b c" + "z" * 495
+    assert wire.one_line("\n\n") == "no reason given"
+    tail = wire.clip_tail("\x00" + "\u20ac" * 2000 + "end\n")
+    assert len(tail.encode()) <= wire.TAIL_BYTES and tail.endswith("\u20acend\n")
+    assert wire.clip_tail("ok\r\n\tfine") == "ok\r\n\tfine"
+    assert wire.clip_tail("nul\x00") == "nul\ufffd"
+    # Whatever they are given, the result is accepted by the contract.
+    wire.Failure(code="exit", reason=wire.one_line("\x00" * 3),
+                 output_tail=wire.clip_tail("\udcff" * 5000))
+
+
+def test_lease_messages_round_trip() -> None:
+    renew = wire.LeaseRenew(job_id="abc", agent="robot-1")
+    assert wire.decode_lease_renew(wire.encode(renew)) == renew
+    state = wire.LeaseState(job_id="abc", active=False, expires_at=NOW)
+    assert wire.decode_lease_state(wire.encode(state)) == state
+    with pytest.raises(wire.ProtocolError) as info:
+        wire.decode_lease_state(json.dumps({"version": 1, "kind": "lease_state",
+                                            "job_id": "abc", "active": 1,
+                                            "expires_at": NOW.isoformat()}))
+    assert info.value.code == "malformed"
+    assert wire.KEYS.jobs_renew == "apetune/v1/jobs/renew"
+
+
+def test_a_failure_built_from_any_text_can_be_sent() -> None:
+    failure = wire.Failure(code="internal", reason=wire.one_line("bad \udcff name"),
+                           output_tail=wire.clip_tail("file \udcff\n"))
+    result = wire.ExecutionResult(job_id="a", trial_id="1", index=0, failure=failure,
+                                  agent="robot-1", started_at=NOW, finished_at=NOW)
+    assert wire.decode_execution_result(wire.encode(result)).failure == failure

@@ -57,6 +57,24 @@ def test_a_first_release_database_is_upgraded_losing_nothing(db_url: str) -> Non
             assert store.record_execution(lease.job_id, queued.id, i, metrics, "sim-1",
                                           now=NOW) == "recorded"
         assert store.get_trial(queued.id).metrics["ape"] == pytest.approx(0.2)
+        # Step 5: old trials are not failed; failures go to their own table.
+        assert "failed" in _columns(db_url, "trials") and not done.failed
+        assert store.record_failure(lease.job_id, queued.id, 0, "exit", "late", "", "sim-1",
+                                    now=NOW) == "duplicate"  # index 0 succeeded already
+        assert store.list_failures(queued.id) == []
+        from service.storage import NewCampaign
+
+        c2 = store.create_campaign(NewCampaign(
+            name="new", system="sim", context="DN", objective="ape", strategy="random",
+            budget=1, executions_per_trial=1, parallel_trials=1, seed=0,
+            options={"failures": {"retries": 0}}), now=NOW)
+        (t2,) = store.add_trials(c2.id, [([0.0] * 6, {f"theta_{i}": 0.0 for i in range(1, 7)})],
+                                 now=NOW)
+        lease2 = store.take_lease("sim-1", ANY_SIM, now=NOW)
+        assert store.record_failure(lease2.job_id, t2.id, 0, "timeout", "hung", "tail\n",
+                                    "sim-1", now=NOW) == "recorded"
+        assert store.get_trial(t2.id).failed
+        assert [f.reason for f in store.list_failures(t2.id)] == ["hung"]
     finally:
         store.close()
     # Opening it again changes nothing (the upgrade is idempotent).
