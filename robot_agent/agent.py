@@ -62,7 +62,7 @@ RENEW_MAX_SECONDS = 60.0
 
 
 class AgentError(RuntimeError):
-    """The agent cannot go on (cannot connect within connect_timeout, backend failure)."""
+    """The agent cannot go on (cannot connect within connect_timeout, job pulls refused)."""
 
 
 @dataclass
@@ -154,7 +154,7 @@ class Agent:
         return self._stop.is_set()
 
     def run(self) -> AgentStats:
-        """Serve until stopped. Raises AgentError when it cannot connect or the backend fails.
+        """Serve until stopped. Raises AgentError when it cannot connect or pulls are refused.
 
         The session is closed and the backend released on every exit path.
         """

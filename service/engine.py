@@ -56,6 +56,10 @@ Campaign options (``CampaignSpec``; stored in ``campaigns.options`` at creation)
   ``Campaign.more_executions`` (``tuner.executions``) and either raises its target, which
   queues it again for the missing indices only (``Store.extend_trial``; seeds follow
   ``job_seed`` as always, a replayed report is a duplicate), or makes it final.
+- ``failures: {retries: N}`` (default 1): a failed execution (``Failure`` in a report) is
+  stored as such and re-run with the same seed under a later lease up to N times; one more
+  failure drops its trial as ``failed`` (completed, dropped, no metric), which counts against
+  the budget and is told to the strategy as a dropped trial (``Store.record_failure``).
 - ``stop`` (gp-bo only): the EI of each proposal is stored with its trial and handed back to
   the rebuilt campaign, so the rule sees the same evidence as in-process; when it fires the
   campaign completes once its trials in flight are in, with ``stop_reason`` saying why.
