@@ -434,3 +434,43 @@ def test_an_execution_longer_than_the_lease_keeps_it(db_url: str, command_system
     assert agent.stats.renewals >= 3
     store.close()
 
+
+
+# -- the engine: the rule as a campaign option, the tuner told a failed trial as dropped ----------
+
+
+def test_the_engine_drops_a_failed_trial_and_completes_the_budget(engine, store, clock) -> None:
+    from service.engine import CampaignSpec
+
+    view = engine.create_campaign(CampaignSpec(
+        name="f", system="sim", model="DN", objective="ape", strategy="gp-bo", budget=3,
+        executions_per_trial=1, failures={"retries": 0}, seed=4))
+    cid = view.campaign.id
+    assert view.campaign.options["failures"] == {"retries": 0}
+    request = wire.JobRequest(agent="sim-1", capabilities=CAPS)
+    outcomes = []
+    for k in range(3):
+        engine.step()
+        job = engine.pull_job(request)
+        assert job is not None
+        now = clock()
+        fields = dict(job_id=job.job_id, trial_id=job.trial_id, index=0, agent="sim-1",
+                      started_at=now, finished_at=now)
+        if k == 0:
+            result = wire.ExecutionResult(**fields, failure=wire.Failure(
+                code="timeout", reason="did not finish within 600 s", output_tail="..."))
+        else:
+            result = wire.ExecutionResult(**fields, metrics=wire.Metrics(**METRICS))
+        outcomes.append(engine.report_execution(result).status)
+    engine.step()
+    assert outcomes == ["recorded"] * 3
+    c = engine.get_campaign(cid)
+    assert c.campaign.status == "completed"
+    assert (c.progress.trials_completed, c.progress.trials_failed) == (3, 1)
+    trials = store.list_trials(cid, order="completion")
+    assert [t.failed for t in trials] == [True, False, False]
+    assert c.best is not None and c.best.trial_id != trials[0].id
+    # What the strategy learns from: the failed θ as a dropped (penalised) trial, not nothing.
+    tuner = engine._tuner(c.campaign, trials, [])
+    assert [r.dropped for r in tuner.records] == [True, False, False]
+    assert len({tuple(t.theta) for t in trials}) == 3
