@@ -357,7 +357,8 @@ class Agent:
             )
 
     def _report(self, result: wire.ExecutionResult) -> bool:
-        """Report until acknowledged. False when given up (non-retryable error, stop grace)."""
+        """Report until acknowledged. False when given up (non-retryable error, stop grace) or
+        when the server says the job's lease ended after a failure report."""
         payload = wire.encode(result)
         delay = self.options.backoff_min
         give_up_at: float | None = None
@@ -383,6 +384,12 @@ class Agent:
                         self.stats.duplicates += 1
                     else:
                         self.stats.recorded += 1
+                    if ack.lease_active is False and result.failure is not None:
+                        # The failure dropped the trial (or the lease ended): the rest of the
+                        # job would be run for nothing.
+                        log.info("job %s: lease ended after the failure of execution %s; "
+                                 "not running the rest", result.job_id, result.index)
+                        return False
                     return True
             elif kind == "error":
                 error: wire.ErrorReply = body  # type: ignore[assignment]

@@ -777,8 +777,10 @@ class Engine:
             )
         if status == "recorded":
             self.wake()  # the trial may have completed: let the worker refill now
+        # After a failure (rare: one extra read), the agent learns whether its job goes on.
+        active = None if result.failure is None else self.store.get_lease(result.job_id).active
         return ResultAck(job_id=result.job_id, trial_id=result.trial_id, index=result.index,
-                         status=status)
+                         status=status, lease_active=active)
 
     def renew_lease(self, request: wire.LeaseRenew) -> wire.LeaseState:
         """An agent's heartbeat while it runs an execution of ``request.job_id``: the lease is

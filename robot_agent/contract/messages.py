@@ -574,6 +574,7 @@ class ResultAck(_Message):
 
     ``status`` is ``recorded`` the first time, ``duplicate`` when (trial_id, index) was already
     stored (a retry, or another agent after a lease expiry); either way the agent is done with it.
+    ``lease_active`` (failure reports only) tells whether to go on with the job.
     """
 
     kind: Literal["result_ack"] = "result_ack"
@@ -581,6 +582,10 @@ class ResultAck(_Message):
     trial_id: Identifier
     index: Int = Field(ge=0, lt=MAX_EXECUTIONS)
     status: Literal["recorded", "duplicate"]
+    #: After a failure report: whether the job's lease still holds. False when the failure
+    #: dropped the trial (or the lease ended otherwise): run no further execution of the job.
+    #: None (omitted) after a report with metrics.
+    lease_active: StrictBool | None = None
 
 
 class LeaseRenew(_Message):

@@ -327,6 +327,29 @@ def test_an_execution_failure_travels_with_its_code_reason_and_tail() -> None:
     assert tail.endswith("\ufffdlast words\n") and len(tail.encode()) <= wire.TAIL_BYTES
 
 
+def test_a_failure_that_ends_the_lease_stops_the_job() -> None:
+    from robot_agent.backends import ExecutionFailed
+
+    class Failing(TrivialBackend):
+        def run_execution(self, *args, **kwargs):
+            raise ExecutionFailed("exited with status 1", code="exit")
+
+    def on_report(msg: wire.ExecutionResult, n: int):
+        return "ok", wire.ResultAck(job_id=msg.job_id, trial_id=msg.trial_id, index=msg.index,
+                                    status="recorded", lease_active=False)
+
+    port = free_port()
+    server = ScriptedServer(port, job_once(a_job([0, 1, 2])), on_report)
+    try:
+        run = Running(Agent(Failing(), options(port)))
+        assert wait_for(lambda: len(server.reports) >= 1 and len(server.pulls) >= 2)
+        run.stop()
+    finally:
+        server.close()
+    assert [r.index for r in server.reports] == [0]  # 1 and 2 were not run for nothing
+    assert run.agent.stats.executions == 1
+
+
 def test_metrics_outside_the_contract_are_a_metrics_failure_not_a_crash() -> None:
     class Negative(TrivialBackend):
         def run_execution(self, *args, **kwargs):

@@ -209,7 +209,8 @@ def test_hostile_failure_reports_are_refused(case: str, client, leased, store) -
     honest = json.dumps(failure_obj(leased)).encode()
     for status in ("recorded", "duplicate"):
         kind, ack = ask(client, wire.RESULTS_REPORT, honest)
-        assert kind == "ok" and ack.status == status
+        # One failure of index 0 is within the rule; the job's other executions go on.
+        assert kind == "ok" and ack.status == status and ack.lease_active is True
     (f,) = store.list_failures(trial)
     assert (f.code, f.reason, f.output_tail) == (
         "exit", "the command exited with status 3", "Traceback ...\nValueError: boom\n")
@@ -461,9 +462,11 @@ def test_the_engine_drops_a_failed_trial_and_completes_the_budget(engine, store,
                 code="timeout", reason="did not finish within 600 s", output_tail="..."))
         else:
             result = wire.ExecutionResult(**fields, metrics=wire.Metrics(**METRICS))
-        outcomes.append(engine.report_execution(result).status)
+        ack = engine.report_execution(result)
+        outcomes.append((ack.status, ack.lease_active))
     engine.step()
-    assert outcomes == ["recorded"] * 3
+    # The failure dropped its trial at once (retries 0): its ack tells the agent to stop.
+    assert outcomes == [("recorded", False), ("recorded", None), ("recorded", None)]
     c = engine.get_campaign(cid)
     assert c.campaign.status == "completed"
     assert (c.progress.trials_completed, c.progress.trials_failed) == (3, 1)
