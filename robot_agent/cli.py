@@ -3,7 +3,8 @@
 The command lives with the agent, not the server, so that a robot runs it with nothing of the
 server's stack (``service.cli`` registers it into the ``apetune`` app). Bad arguments become a
 one-line ``error: ...`` on stderr with exit status 2; an agent that cannot go on (cannot
-connect within ``--connect-timeout``, robot failure) exits with status 1.
+connect within ``--connect-timeout``, job pulls refused) exits with status 1; a failed
+execution is reported to the server and the agent goes on.
 
 Which robots it can serve comes from the system registry (``tuner.registry``): every system
 that this process can evaluate (``sim``, ``vo``, ``lo``, and systems of ``--systems FILE``
