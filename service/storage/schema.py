@@ -12,7 +12,8 @@ loses nothing:
 4. ``campaigns.options`` (baseline, warm start, executions policy; NULL reads as none),
    ``campaigns.stop_reason``, ``trials.executions_target`` and ``trials.racing`` (adaptive
    executions), ``trials.proposal_ei`` (the stop rule's evidence);
-5. failed executions: ``trials.failed`` (a trial dropped by the failure rule); the table
+5. failed executions: ``trials.failed`` (a trial dropped by the failure rule),
+   ``leases.failed`` (indices that failed under a job); the table
    ``execution_failures`` itself is new, so ``create_all`` makes it on an old database.
 
 Two servers starting on one PostgreSQL database serialise the upgrade on an advisory lock;
@@ -93,6 +94,8 @@ def _add_failures(conn: Connection, sqlite: bool) -> None:
     if "failed" not in _columns(conn, "trials"):
         conn.exec_driver_sql("ALTER TABLE trials ADD COLUMN failed BOOLEAN NOT NULL DEFAULT "
                              + ("0" if sqlite else "false"))
+    if "failed" not in _columns(conn, "leases"):
+        conn.exec_driver_sql("ALTER TABLE leases ADD COLUMN failed JSON")
 
 
 STEPS = (_add_validation_columns, _metrics_as_json, _widen_system, _add_campaign_options,

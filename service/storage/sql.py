@@ -152,11 +152,6 @@ _COMPLETE_TRIAL = (
 _FAILURES = ExecutionFailureModel.__table__
 _INSERT_FAILURE = insert(_FAILURES)
 
-_JOB_FAILED_INDICES = select(_FAILURES.c.exec_index).where(
-    _FAILURES.c.job_id == bindparam("job_id")
-)
-"""Indices that failed under one job: settled for its lease (re-run under another)."""
-
 _REQUEUE_LEASED = (
     update(_TRIALS)
     .where(_TRIALS.c.id == bindparam("b_trial_id"), _TRIALS.c.state == "leased")
@@ -1007,9 +1002,8 @@ class SqlStore(Store):
         or failed under it (a trial still missing executions then goes back to the queue: its
         failed indices are re-run under a new lease), else extend it (a report is a
         heartbeat)."""
-        todo = set(lease.executions) - done
-        if todo:
-            todo -= set(s.scalars(_JOB_FAILED_INDICES, {"job_id": lease.id}))
+        # The lease row carries its failed indices: no extra read on the report's hot path.
+        todo = set(lease.executions) - done - set(lease.failed or ())
         if not todo:
             s.execute(_END_LEASE_DONE, {"b_job_id": lease.id, "b_now": now})
             if not set(lease.executions) <= done:
@@ -1056,6 +1050,8 @@ class SqlStore(Store):
                     "output_tail": output_tail, "agent": agent, "job_id": job_id,
                     "started_at": started_at, "finished_at": finished_at, "recorded_at": now,
                 })
+                lease.failed = [*(lease.failed or ()), index]
+                s.flush()  # before any Core UPDATE of the lease below
                 if trial.state in ("completed", "cancelled"):
                     return "recorded"  # stored for the record; it changes nothing
                 if len(attempts) + 1 > failure_retries(campaign.options):

@@ -266,8 +266,11 @@ class LeaseModel(Base):
     active: Mapped[bool] = mapped_column(Boolean, default=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime)
     ended_at: Mapped[datetime | None] = mapped_column(UTCDateTime, default=None)
-    #: done | completed | expired | released | cancelled
+    #: done | completed | expired | released | cancelled | superseded | failed
     end_reason: Mapped[str | None] = mapped_column(String(16), default=None)
+    #: indices that failed under this job (settled for it: re-run under another lease); kept
+    #: on the lease so that a report settles it without reading the failures
+    failed: Mapped[list[int] | None] = mapped_column(JSON, default=None)
 
 
 # One lock per SQLite database *file*: two Database objects on one file (an old and a new
