@@ -294,9 +294,10 @@ class Store(ABC):
         Returns ``"duplicate"`` (nothing changes) if the index is already recorded, else
         ``"recorded"``. A report is accepted after its lease expired if the index is still
         missing. Recording the last missing index completes the trial (means, dropped,
-        objective value) and ends its leases; an active lease whose indices are all in ends
-        too. With ``extend_lease_seconds``, a still-active lease is extended to at least
-        ``now + extend_lease_seconds`` (a report is a heartbeat).
+        objective value) and ends its leases; an active lease whose indices are all in
+        (recorded, or failed under it) ends too, and its trial, if still missing executions, is
+        queued again. With ``extend_lease_seconds``, a still-active lease is extended to at
+        least ``now + extend_lease_seconds`` (a report is a heartbeat).
         """
 
     @abstractmethod
