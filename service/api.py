@@ -129,6 +129,8 @@ class CampaignOut(BaseModel):
     warm_from: list[int] = Field(default_factory=list)
     #: why the campaign completed before its budget (its stop rule), else None
     stop_reason: str | None = None
+    #: the failure rule: a failed execution is re-run this many times, then its trial fails
+    failure_retries: int = 1
 
 
 class ValidateIn(BaseModel):
@@ -280,6 +282,7 @@ def _campaign_out(view: CampaignView) -> CampaignOut:
         best=_best_out(b), kind=c.kind, parent_id=c.parent_id,
         baseline=_best_out(view.baseline), improvement=view.improvement,
         warm_from=list(c.options.get("warm_from", [])), stop_reason=c.stop_reason,
+        failure_retries=c.failure_retries,
     )
 
 

@@ -332,6 +332,7 @@ def test_failing_executions_are_rerun_dropped_and_the_campaign_completes(
             thread.join(30)
     modes = {t["id"]: _mode(t["params"]) for t in trials}
     assert set(modes.values()) == {"exit", "timeout", "output", "ok"}, modes  # every case ran
+    assert campaign["failure_retries"] == 1
     assert campaign["progress"]["trials_completed"] == 8  # the budget, failures included
     assert campaign["progress"]["trials_failed"] == len(failed) >= 3
     for t in trials:
