@@ -60,7 +60,14 @@ from service.engine import (
 from service.http_guard import RequestGuard
 from service.pages import install_pages
 from service.settings import Settings, get_settings
-from service.storage import ExecutionRow, FailureRow, SqlStore, Store, TrialRow
+from service.storage import (
+    DEFAULT_FAILURE_RETRIES,
+    ExecutionRow,
+    FailureRow,
+    SqlStore,
+    Store,
+    TrialRow,
+)
 from tuner.registry import SYSTEMS, SystemSpec
 
 log = logging.getLogger(__name__)
@@ -130,7 +137,7 @@ class CampaignOut(BaseModel):
     #: why the campaign completed before its budget (its stop rule), else None
     stop_reason: str | None = None
     #: the failure rule: a failed execution is re-run this many times, then its trial fails
-    failure_retries: int = 1
+    failure_retries: int = DEFAULT_FAILURE_RETRIES
 
 
 class ValidateIn(BaseModel):
