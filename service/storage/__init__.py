@@ -15,6 +15,8 @@ from service.storage.records import (
     ACTIVE_STATUSES,
     CAMPAIGN_KINDS,
     CAMPAIGN_STATUSES,
+    CONFLICT_POLICIES,
+    DEFAULT_CONFLICT_POLICY,
     FIXED_STRATEGY,
     TERMINAL_STATUSES,
     TRIAL_STATES,
@@ -24,6 +26,7 @@ from service.storage.records import (
     AgentRow,
     CampaignRow,
     Conflict,
+    ConflictRow,
     ExecutionRow,
     InvalidReport,
     Lease,
@@ -38,9 +41,10 @@ from service.storage.records import (
 from service.storage.sql import SqlStore, trial_means
 
 __all__ = [
-    "ACTIVE_STATUSES", "CAMPAIGN_KINDS", "CAMPAIGN_STATUSES", "FIXED_STRATEGY",
+    "ACTIVE_STATUSES", "CAMPAIGN_KINDS", "CAMPAIGN_STATUSES", "CONFLICT_POLICIES",
+    "DEFAULT_CONFLICT_POLICY", "FIXED_STRATEGY",
     "TERMINAL_STATUSES", "TRIAL_STATES", "TUNING", "VALIDATION", "WILDCARD", "AgentRow",
-    "CampaignRow", "Conflict", "ExecutionRow", "InvalidReport", "Lease", "NewCampaign",
-    "NotFound", "RecordResult", "SqlStore", "Store", "StoreError", "TrialCounts", "TrialRow",
-    "UnknownJob", "trial_means",
+    "CampaignRow", "Conflict", "ConflictRow", "ExecutionRow", "InvalidReport", "Lease",
+    "NewCampaign", "NotFound", "RecordResult", "SqlStore", "Store", "StoreError",
+    "TrialCounts", "TrialRow", "UnknownJob", "trial_means",
 ]

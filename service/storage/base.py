@@ -31,10 +31,13 @@ A *lease* is one job handed to one agent: one trial and the execution indices th
 when it was taken, valid until ``expires_at``. A trial has at most one active lease. Reports
 are idempotent on (trial, index): the first report of an index is ``"recorded"``, any later one
 (a retry, or a late agent whose lease expired and whose index was re-run elsewhere) is
-``"duplicate"`` and changes nothing. A late report whose index is *still* missing is accepted,
-whether or not its lease expired, so finished work is never thrown away. When the last missing
-execution of a trial is recorded, the trial completes with its trial means, in the same
-transaction; it is dropped when any execution had ``n_obs == 0``.
+``"duplicate"`` and changes nothing, as long as it carries the same metrics; a *different*
+second result is a ``"conflict"``: stored apart (``list_conflicts``), counted on the trial,
+logged, and handled by the campaign's conflict policy (re-run the trial, drop it, or keep the
+first result; ``records.DEFAULT_CONFLICT_POLICY``). A late report whose index is *still*
+missing is accepted, whether or not its lease expired, so finished work is never thrown
+away. When the last missing execution of a trial is recorded, the trial completes with its
+trial means, in the same transaction; it is dropped when any execution had ``n_obs == 0``.
 
 Atomicity
 ---------
@@ -62,6 +65,7 @@ from robot_agent.contract.messages import Capabilities
 from service.storage.records import (
     AgentRow,
     CampaignRow,
+    ConflictRow,
     ExecutionRow,
     Lease,
     NewCampaign,
@@ -214,6 +218,11 @@ class Store(ABC):
         """Executions of a trial by index (NotFound if the trial does not exist)."""
 
     @abstractmethod
+    def list_conflicts(self, trial_id: int) -> list[ConflictRow]:
+        """Conflicting second results of a trial's executions, by index then arrival
+        (NotFound if the trial does not exist)."""
+
+    @abstractmethod
     def list_campaign_executions(self, campaign_id: int) -> list[ExecutionRow]:
         """Every execution of every trial of a campaign, by trial id then index, in one go
         (NotFound if the campaign does not exist)."""
@@ -277,7 +286,10 @@ class Store(ABC):
         ``metrics`` has ``ape, sol, aol, n_obs`` and optionally ``sse``; NaN/inf/None are stored
         as None (undefined). Raises UnknownJob for an unknown ``job_id``, InvalidReport when the
         job is not for ``trial_id``, was leased to another agent, or does not cover ``index``.
-        Returns ``"duplicate"`` (nothing changes) if the index is already recorded, else
+        Returns ``"duplicate"`` (nothing changes) if the index is already recorded with the
+        same metrics (``sql.same_result``), ``"conflict"`` if it is recorded with different
+        ones (the second result is stored as a :class:`ConflictRow`, never in the means, and
+        the campaign's conflict policy applied: ``records.DEFAULT_CONFLICT_POLICY``), else
         ``"recorded"``. A report is accepted after its lease expired if the index is still
         missing. Recording the last missing index completes the trial (means, dropped,
         objective value) and ends its leases; an active lease whose indices are all in ends

@@ -15,7 +15,8 @@ from robot_agent.contract.messages import Capabilities
 
 CampaignStatus = Literal["pending", "running", "completed", "cancelled", "failed"]
 TrialState = Literal["queued", "leased", "completed", "cancelled"]
-RecordResult = Literal["recorded", "duplicate"]
+RecordResult = Literal["recorded", "duplicate", "conflict"]
+ConflictPolicy = Literal["rerun", "drop", "keep_first"]
 
 CAMPAIGN_STATUSES: tuple[str, ...] = ("pending", "running", "completed", "cancelled", "failed")
 ACTIVE_STATUSES: tuple[str, ...] = ("pending", "running")
@@ -25,6 +26,18 @@ TUNING, VALIDATION = "tuning", "validation"
 CAMPAIGN_KINDS: tuple[str, ...] = (TUNING, VALIDATION)
 FIXED_STRATEGY = "fixed"
 """Strategy name of a validation campaign: its one θ is given, no tuner is ever asked."""
+
+CONFLICT_POLICIES: tuple[str, ...] = ("rerun", "drop", "keep_first")
+DEFAULT_CONFLICT_POLICY = "rerun"
+"""What a tuning campaign does with a trial one of whose executions got a second, different
+result (``campaigns.options["conflicts"]``; ``Store.record_execution``):
+
+- ``rerun`` (default): the trial is cancelled and its θ queued again as a new trial (fresh
+  seeds); the server cannot tell which of two runs of one seed is wrong, and a re-run measures
+  the θ again at the cost of one trial. A re-run that conflicts again, or a conflict after the
+  campaign finished, drops the trial instead.
+- ``drop``: the trial is dropped (kept and shown, never the best, told to the tuner as dropped).
+- ``keep_first``: the first result stands; the conflict is only stored and shown."""
 
 WILDCARD = "*"
 """A context list containing ``"*"`` means every context of that system."""
@@ -121,6 +134,8 @@ class TrialCounts:
     cancelled: int = 0
     dropped: int = 0
     executions: int = 0
+    #: conflicting second results stored for the campaign's executions
+    conflicts: int = 0
 
     @property
     def in_flight(self) -> int:
@@ -150,6 +165,8 @@ class TrialRow:
     racing: bool = False
     #: EI / |best| when this θ was proposed (campaigns with a stop rule), else None
     proposal_ei: float | None = None
+    #: conflicting second results stored for this trial's executions (``ConflictRow``)
+    conflicts: int = 0
 
 
 @dataclass(frozen=True)
@@ -187,6 +204,26 @@ class ExecutionRow:
     @property
     def n_obs(self) -> int:
         return int(self.metrics.get("n_obs") or 0)
+
+
+@dataclass(frozen=True)
+class ConflictRow:
+    """A second, different result for an execution already recorded: kept as data, never
+    used in the trial's means. ``action`` is what the campaign's conflict policy did:
+    ``kept`` (the first result stands), ``dropped`` (the trial was dropped) or ``rerun`` (the
+    trial was cancelled and ``rerun_trial_id`` queued with its θ)."""
+
+    id: int
+    trial_id: int
+    index: int
+    metrics: dict[str, float | None]
+    agent: str
+    job_id: str | None
+    started_at: datetime | None
+    finished_at: datetime | None
+    recorded_at: datetime
+    action: str
+    rerun_trial_id: int | None = None
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,9 @@ loses nothing:
 3. PostgreSQL: ``campaigns.system`` widened to 32 characters (declared systems' names);
 4. ``campaigns.options`` (baseline, warm start, executions policy; NULL reads as none),
    ``campaigns.stop_reason``, ``trials.executions_target`` and ``trials.racing`` (adaptive
-   executions), ``trials.proposal_ei`` (the stop rule's evidence).
+   executions), ``trials.proposal_ei`` (the stop rule's evidence);
+5. the ``execution_conflicts`` table (conflicting second results), a table of its own so that
+   no existing table changes: ``create_all`` makes it, the step only checks it is there.
 
 Two servers starting on one PostgreSQL database serialise the upgrade on an advisory lock;
 SQLite writers of one process share the file's lock, and each step's ``ALTER`` is checked
@@ -23,7 +25,7 @@ from __future__ import annotations
 from sqlalchemy import inspect, text
 from sqlalchemy.engine import Connection
 
-from service.storage.tables import Base, Database
+from service.storage.tables import Base, ConflictModel, Database
 
 #: The per-metric columns of the first release (schema 0), in that order.
 LEGACY_METRIC_COLUMNS: tuple[str, ...] = ("sse", "ape", "sol", "aol", "n_obs")
@@ -87,7 +89,13 @@ def _add_campaign_options(conn: Connection, sqlite: bool) -> None:
                              + ("0" if sqlite else "false"))
 
 
-STEPS = (_add_validation_columns, _metrics_as_json, _widen_system, _add_campaign_options)
+def _add_conflicts_table(conn: Connection, sqlite: bool) -> None:
+    # create_all made it already; checkfirst keeps the step idempotent on its own.
+    ConflictModel.__table__.create(conn, checkfirst=True)  # type: ignore[attr-defined]
+
+
+STEPS = (_add_validation_columns, _metrics_as_json, _widen_system, _add_campaign_options,
+         _add_conflicts_table)
 
 
 def create_schema(db: Database) -> None:

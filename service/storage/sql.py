@@ -23,6 +23,8 @@ from service.storage.base import Store
 from service.storage.records import (
     ACTIVE_STATUSES,
     CAMPAIGN_STATUSES,
+    CONFLICT_POLICIES,
+    DEFAULT_CONFLICT_POLICY,
     FIXED_STRATEGY,
     TERMINAL_STATUSES,
     TUNING,
@@ -30,6 +32,7 @@ from service.storage.records import (
     AgentRow,
     CampaignRow,
     Conflict,
+    ConflictRow,
     ExecutionRow,
     InvalidReport,
     Lease,
@@ -44,6 +47,7 @@ from service.storage.schema import create_schema
 from service.storage.tables import (
     AgentModel,
     CampaignModel,
+    ConflictModel,
     Database,
     ExecutionModel,
     LeaseModel,
@@ -105,6 +109,20 @@ _FLIP_TO_LEASED = (
     update(_TRIALS)
     .where(_TRIALS.c.id == bindparam("b_trial_id"), _TRIALS.c.state == "queued")
     .values(state="leased", updated_at=bindparam("b_now"))
+)
+
+_CONFLICTS = ConflictModel.__table__
+
+_N_CONFLICTS = (
+    select(func.count()).select_from(_CONFLICTS)
+    .where(_CONFLICTS.c.trial_id == TrialModel.id)
+    .correlate(TrialModel)
+    .scalar_subquery()
+)
+"""Conflicting results stored for the outer query's trial."""
+
+_STORED_EXECUTION = select(_EXECUTIONS.c.metrics, _EXECUTIONS.c.agent).where(
+    _EXECUTIONS.c.trial_id == bindparam("trial_id"), _EXECUTIONS.c.exec_index == bindparam("index")
 )
 
 _INSERT_LEASE = insert(_LEASES)
@@ -188,7 +206,7 @@ def _campaign_row(m: CampaignModel) -> CampaignRow:
     )
 
 
-def _trial_row(m: TrialModel | Any, executions_recorded: int) -> TrialRow:
+def _trial_row(m: TrialModel | Any, executions_recorded: int, conflicts: int = 0) -> TrialRow:
     """From an ORM object or a Core row of the trials table (same attribute names)."""
     return TrialRow(
         id=m.id, campaign_id=m.campaign_id, seq=m.seq, theta=[float(x) for x in m.theta],
@@ -197,7 +215,40 @@ def _trial_row(m: TrialModel | Any, executions_recorded: int) -> TrialRow:
         dropped=bool(m.dropped), executions_recorded=int(executions_recorded),
         created_at=m.created_at, updated_at=m.updated_at, completed_at=m.completed_at,
         executions_target=m.executions_target, racing=bool(m.racing),
-        proposal_ei=m.proposal_ei,
+        proposal_ei=m.proposal_ei, conflicts=int(conflicts or 0),
+    )
+
+
+#: Relative tolerance under which two reports of one execution are the same result (a retry,
+#: or a deterministic re-run of the same seed): JSON carries doubles exactly, this only
+#: absorbs another encoder's last-digit rounding.
+SAME_RESULT_RTOL = 1e-9
+
+
+def same_result(a: Mapping[str, Any], b: Mapping[str, Any]) -> bool:
+    """Whether two stored metric maps (``_values``) report the same execution result: every
+    metric either undefined in both or equal within ``SAME_RESULT_RTOL``."""
+    for name in set(a) | set(b):
+        x, y = a.get(name), b.get(name)
+        if x is None or y is None:
+            if x is not y:
+                return False
+        elif not math.isclose(float(x), float(y), rel_tol=SAME_RESULT_RTOL, abs_tol=0.0):
+            return False
+    return True
+
+
+def conflict_policy(options: Mapping[str, Any] | None) -> str:
+    """A campaign's conflict policy (``records.DEFAULT_CONFLICT_POLICY`` when not stored)."""
+    policy = (options or {}).get("conflicts", DEFAULT_CONFLICT_POLICY)
+    return policy if policy in CONFLICT_POLICIES else DEFAULT_CONFLICT_POLICY
+
+
+def _conflict_row(r: Any) -> ConflictRow:
+    return ConflictRow(
+        id=r.id, trial_id=r.trial_id, index=r.exec_index, metrics=dict(r.metrics or {}),
+        agent=r.agent, job_id=r.job_id, started_at=r.started_at, finished_at=r.finished_at,
+        recorded_at=r.recorded_at, action=r.action, rerun_trial_id=r.rerun_trial_id,
     )
 
 
@@ -338,6 +389,11 @@ class SqlStore(Store):
     @staticmethod
     def _recorded_indices(s: Session, trial_id: int) -> set[int]:
         return set(s.scalars(_RECORDED_INDICES, {"trial_id": trial_id}))
+
+    @staticmethod
+    def _conflict_count(s: Session, trial_id: int) -> int:
+        return int(s.scalar(select(func.count()).select_from(_CONFLICTS)
+                            .where(_CONFLICTS.c.trial_id == trial_id)) or 0)
 
     @staticmethod
     def _execution_counts(
@@ -531,9 +587,15 @@ class SqlStore(Store):
             .join(ExecutionModel, ExecutionModel.trial_id == TrialModel.id)
             .group_by(TrialModel.campaign_id)
         )
+        conflicts = (
+            select(TrialModel.campaign_id, func.count(_CONFLICTS.c.id))
+            .join(_CONFLICTS, _CONFLICTS.c.trial_id == TrialModel.id)
+            .group_by(TrialModel.campaign_id)
+        )
         if ids is not None:
             by_state = by_state.where(TrialModel.campaign_id.in_(ids))
             execs = execs.where(TrialModel.campaign_id.in_(ids))
+            conflicts = conflicts.where(TrialModel.campaign_id.in_(ids))
         acc: dict[int, dict[str, int]] = {}
         with self.db.read() as s:
             if ids is None:
@@ -547,6 +609,8 @@ class SqlStore(Store):
                     d["dropped"] = int(dropped or 0)
             for cid, n in s.execute(execs):
                 acc.setdefault(cid, {})["executions"] = int(n)
+            for cid, n in s.execute(conflicts):
+                acc.setdefault(cid, {})["conflicts"] = int(n)
         return {cid: TrialCounts(**d) for cid, d in acc.items()}
 
     # -- trials -----------------------------------------------------------------------------
@@ -657,7 +721,7 @@ class SqlStore(Store):
             if m is None:
                 raise NotFound(f"trial {trial_id} not found")
             n = self._execution_counts(s, [trial_id], None).get(trial_id, 0)
-            return _trial_row(m, n)
+            return _trial_row(m, n, self._conflict_count(s, trial_id))
 
     def list_trials(
         self,
@@ -679,7 +743,8 @@ class SqlStore(Store):
         # nothing here is modified. Trial columns keep their attribute names, so _trial_row
         # reads both kinds.
         q = (
-            select(TrialModel.__table__, func.coalesce(counts.c.n, 0).label("n_done"))
+            select(TrialModel.__table__, func.coalesce(counts.c.n, 0).label("n_done"),
+                   _N_CONFLICTS.label("n_conflicts"))
             .outerjoin(counts, counts.c.trial_id == TrialModel.id)
             .where(TrialModel.campaign_id == campaign_id)
         )
@@ -696,7 +761,7 @@ class SqlStore(Store):
         with self.db.read() as s:
             if s.get(CampaignModel, campaign_id) is None:
                 raise NotFound(f"campaign {campaign_id} not found")
-            return [_trial_row(r, r.n_done) for r in s.execute(q)]
+            return [_trial_row(r, r.n_done, r.n_conflicts) for r in s.execute(q)]
 
     def best_trial(self, campaign_id: int) -> TrialRow | None:
         value = TrialModel.objective_value
@@ -704,7 +769,8 @@ class SqlStore(Store):
         # One query whatever the objective: the sort key flips sign for maximised ones.
         key = case((CampaignModel.objective.in_(maximised), -value), else_=value)
         q = (
-            select(TrialModel.__table__, CampaignModel.executions_per_trial)
+            select(TrialModel.__table__, CampaignModel.executions_per_trial,
+                   _N_CONFLICTS.label("n_conflicts"))
             .join(CampaignModel, CampaignModel.id == TrialModel.campaign_id)
             .where(TrialModel.campaign_id == campaign_id, TrialModel.state == "completed",
                    TrialModel.dropped.is_(False), value.is_not(None))
@@ -718,7 +784,8 @@ class SqlStore(Store):
                     raise NotFound(f"campaign {campaign_id} not found")
                 return None
             # A completed trial has all its executions.
-            return _trial_row(row, row.executions_per_trial)
+            return _trial_row(row, row.executions_target or row.executions_per_trial,
+                              row.n_conflicts)
 
     def list_executions(self, trial_id: int) -> list[ExecutionRow]:
         with self.db.read() as s:
@@ -727,6 +794,14 @@ class SqlStore(Store):
             q = (select(ExecutionModel).where(ExecutionModel.trial_id == trial_id)
                  .order_by(ExecutionModel.index))
             return [_execution_row(m) for m in s.scalars(q)]
+
+    def list_conflicts(self, trial_id: int) -> list[ConflictRow]:
+        q = (select(_CONFLICTS).where(_CONFLICTS.c.trial_id == trial_id)
+             .order_by(_CONFLICTS.c.exec_index, _CONFLICTS.c.id))
+        with self.db.read() as s:
+            if s.get(TrialModel, trial_id) is None:
+                raise NotFound(f"trial {trial_id} not found")
+            return [_conflict_row(r) for r in s.execute(q)]
 
     def list_campaign_executions(self, campaign_id: int) -> list[ExecutionRow]:
         q = (
@@ -935,7 +1010,13 @@ class SqlStore(Store):
                     )
                 done = self._recorded_indices(s, trial_id)
                 if index in done:
-                    return "duplicate"
+                    first = s.execute(_STORED_EXECUTION,
+                                      {"trial_id": trial_id, "index": index}).one()
+                    if same_result(first.metrics or {}, values):
+                        return "duplicate"
+                    self._record_conflict(s, trial, campaign, index, values, agent, job_id,
+                                          started_at, finished_at, now, first.agent)
+                    return "conflict"
                 s.execute(_INSERT_EXECUTION, {
                     "trial_id": trial_id, "exec_index": index, "metrics": values,
                     "agent": agent, "job_id": job_id, "started_at": started_at,
@@ -963,10 +1044,62 @@ class SqlStore(Store):
             raise
 
     @staticmethod
+    def _record_conflict(s: Session, trial: TrialModel, campaign: CampaignModel, index: int,
+                         values: dict[str, Any], agent: str, job_id: str,
+                         started_at: datetime | None, finished_at: datetime | None,
+                         now: datetime, first_agent: str) -> str:
+        """Store a second, different result of execution ``index`` and apply the campaign's
+        conflict policy (``records.DEFAULT_CONFLICT_POLICY``), in the report's transaction
+        (the caller holds the trial's lock). Returns the action taken."""
+        policy = conflict_policy(campaign.options)
+        action, rerun_id = "kept", None
+        if campaign.kind == TUNING and policy != "keep_first" and trial.state != "cancelled":
+            is_rerun = s.scalar(select(func.count()).select_from(_CONFLICTS)
+                                .where(_CONFLICTS.c.rerun_trial_id == trial.id))
+            if (policy == "rerun" and not is_rerun
+                    and campaign.status in ACTIVE_STATUSES):
+                # Same θ, next seq (so fresh seeds); it replaces the cancelled trial in the
+                # budget, which counts no cancelled trial.
+                last_seq = s.scalar(select(func.max(TrialModel.seq))
+                                    .where(TrialModel.campaign_id == campaign.id))
+                again = TrialModel(
+                    campaign_id=campaign.id, seq=int(last_seq or 0) + 1,
+                    theta=list(trial.theta), params=dict(trial.params), state="queued",
+                    dropped=False, created_at=now, updated_at=now,
+                    executions_target=trial.executions_target,
+                    racing=trial.executions_target is not None, proposal_ei=None,
+                )
+                s.add(again)
+                s.flush()
+                trial.state, trial.updated_at = "cancelled", now
+                s.execute(update(_LEASES)
+                          .where(_LEASES.c.trial_id == trial.id, _LEASES.c.active.is_(True))
+                          .values(active=False, ended_at=now, end_reason="conflict"))
+                action, rerun_id = "rerun", again.id
+            else:
+                trial.dropped, trial.updated_at = True, now
+                action = "dropped"
+        s.execute(insert(_CONFLICTS), {
+            "trial_id": trial.id, "exec_index": index, "metrics": values, "agent": agent,
+            "job_id": job_id, "started_at": started_at, "finished_at": finished_at,
+            "recorded_at": now, "action": action, "rerun_trial_id": rerun_id,
+        })
+        log.warning(
+            "conflict: execution %s of trial %s (campaign %s) reported by %s differs from the "
+            "result %s recorded; policy %s: %s", index, trial.id, campaign.id, agent,
+            first_agent, policy,
+            {"kept": "the first result stands", "dropped": "trial dropped",
+             "rerun": f"trial cancelled, its θ queued again as trial {rerun_id}"}[action])
+        return action
+
+    @staticmethod
     def _complete_trial(s: Session, trial_id: int, objective: str, now: datetime) -> None:
         """Store a trial's means and end its leases (the caller holds the trial's lock)."""
         rows = [_Metrics(m) for m in s.scalars(_TRIAL_EXECUTION_METRICS, {"trial_id": trial_id})]
         means, dropped = trial_means(rows)
+        # A trial dropped for a conflict (policy ``drop``) before it completed stays dropped.
+        dropped = dropped or bool(s.scalar(select(TrialModel.dropped)
+                                           .where(TrialModel.id == trial_id)))
         raw = means.get(objective)
         s.execute(_COMPLETE_TRIAL, {
             "b_trial_id": trial_id, "b_metrics": means, "b_dropped": dropped, "b_now": now,

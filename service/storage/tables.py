@@ -10,6 +10,9 @@ Tables
                 params, state (queued -> leased -> completed, or cancelled), trial means.
 ``executions``  one row per reported execution; UNIQUE(trial_id, exec_index) is what makes a
                 repeated or late report idempotent.
+``execution_conflicts``  one row per second, *different* result for an execution already in
+                ``executions`` (the agent, its metrics, when; what the campaign's conflict policy
+                did). Its own table, so the executions table and its uniqueness stay as they are.
 ``agents``      robot agents seen by the server, with their capabilities.
 ``leases``      one row per job handed to an agent: which execution indices it covers, until when.
 
@@ -206,6 +209,27 @@ class ExecutionModel(Base):
     started_at: Mapped[datetime | None] = mapped_column(UTCDateTime, default=None)
     finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime, default=None)
     recorded_at: Mapped[datetime] = mapped_column(UTCDateTime)
+
+
+class ConflictModel(Base):
+    __tablename__ = "execution_conflicts"
+    __table_args__ = (Index("ix_execution_conflicts_trial", "trial_id", "exec_index"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    trial_id: Mapped[int] = mapped_column(ForeignKey("trials.id", ondelete="CASCADE"))
+    index: Mapped[int] = mapped_column("exec_index", Integer)
+    #: metric name -> value as the second report gave it (as ``executions.metrics``)
+    metrics: Mapped[dict[str, Any]] = mapped_column(JSON)
+    agent: Mapped[str] = mapped_column(String(200))
+    job_id: Mapped[str | None] = mapped_column(String(64), default=None)
+    started_at: Mapped[datetime | None] = mapped_column(UTCDateTime, default=None)
+    finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime, default=None)
+    recorded_at: Mapped[datetime] = mapped_column(UTCDateTime)
+    #: kept | dropped | rerun (``service.storage.records.CONFLICT_POLICIES``)
+    action: Mapped[str] = mapped_column(String(16))
+    #: the trial queued with the same θ when the action was ``rerun``
+    rerun_trial_id: Mapped[int | None] = mapped_column(
+        ForeignKey("trials.id", ondelete="SET NULL"), default=None)
 
 
 class AgentModel(Base):

@@ -200,15 +200,105 @@ def test_duplicate_report_is_idempotent(store: SqlStore, queue: Queue) -> None:
     lease = store.take_lease("a", ANY_SIM)
     assert lease is not None
     assert store.record_execution(lease.job_id, lease.trial_id, 0, METRICS, "a") == "recorded"
-    other = {**METRICS, "ape": 99.0}
-    assert store.record_execution(lease.job_id, lease.trial_id, 0, other, "a") == "duplicate"
+    # The same result again (a retry; JSON from another encoder may round the last digit).
+    again = {**METRICS, "ape": METRICS["ape"] * (1 + 1e-12)}
+    assert store.record_execution(lease.job_id, lease.trial_id, 0, again, "a") == "duplicate"
     (row,) = store.list_executions(lease.trial_id)
     assert row.ape == METRICS["ape"]  # the first report stands
     assert store.record_execution(lease.job_id, lease.trial_id, 1, METRICS, "a") == "recorded"
     assert store.record_execution(lease.job_id, lease.trial_id, 1, METRICS, "a") == "duplicate"
     trial = store.get_trial(lease.trial_id)
     assert trial.state == "completed" and trial.executions_recorded == 2
+    assert trial.conflicts == 0 and store.list_conflicts(trial.id) == []
     assert not store.get_lease(lease.job_id).active
+
+
+def _conflicted_trial(store: SqlStore, queue: Queue, policy: str | None) -> tuple[int, int]:
+    """A running campaign whose one trial (2 executions) completed, then got a second,
+    different result for execution 0 from another agent after a re-lease; (campaign, trial)."""
+    options = {} if policy is None else {"conflicts": policy}
+    cid = queue(store, 1, executions_per_trial=2, budget=2, parallel_trials=1, options=options)
+    now = utcnow()
+    first = store.take_lease("a", ANY_SIM, lease_seconds=1, now=now)
+    assert first is not None
+    # a is slow: its lease expires, b runs the trial with the same seeds and reports first.
+    store.expire_leases(now + timedelta(seconds=2))
+    second = store.take_lease("b", ANY_SIM, now=now + timedelta(seconds=2))
+    assert second is not None and second.trial_id == first.trial_id
+    for i in (0, 1):
+        assert store.record_execution(second.job_id, second.trial_id, i, METRICS, "b") == (
+            "recorded")
+    assert store.get_trial(first.trial_id).state == "completed"
+    # a's late result of execution 0 disagrees (a poisoned or non-deterministic run).
+    poisoned = {**METRICS, "ape": 1e-6, "sse": 1e-6}
+    assert store.record_execution(first.job_id, first.trial_id, 0, poisoned, "a") == "conflict"
+    return cid, first.trial_id
+
+
+@pytest.mark.parametrize("policy", [None, "rerun"])
+def test_a_conflicting_result_is_stored_and_the_trial_re_run(
+    store: SqlStore, queue: Queue, policy: str | None
+) -> None:
+    cid, tid = _conflicted_trial(store, queue, policy)
+    trial = store.get_trial(tid)
+    # Kept as data: the first result is the execution, the second a conflict row.
+    assert [e.ape for e in store.list_executions(tid)] == [METRICS["ape"]] * 2
+    (c,) = store.list_conflicts(tid)
+    assert (c.index, c.agent, c.metrics["ape"], c.action) == (0, "a", 1e-6, "rerun")
+    assert c.recorded_at is not None and c.job_id is not None
+    # Re-run (the default): the trial is cancelled, its θ queued again as a new trial.
+    assert trial.state == "cancelled" and trial.conflicts == 1
+    rerun = store.get_trial(c.rerun_trial_id)
+    assert rerun.theta == trial.theta and rerun.params == trial.params
+    assert rerun.state == "queued" and rerun.seq == trial.seq + 1
+    counts = store.trial_counts([cid])[cid]
+    assert (counts.completed, counts.queued, counts.conflicts) == (0, 1, 1)
+    assert store.best_trial(cid) is None  # nothing completed stands
+    # A re-run that conflicts again is dropped, not re-run forever.
+    lease = store.take_lease("c", ANY_SIM)
+    assert lease is not None and lease.trial_id == rerun.id
+    for i in (0, 1):
+        store.record_execution(lease.job_id, rerun.id, i, METRICS, "c")
+    odd = {**METRICS, "ape": 0.5}
+    assert store.record_execution(lease.job_id, rerun.id, 1, odd, "c") == "conflict"
+    again = store.get_trial(rerun.id)
+    assert again.state == "completed" and again.dropped and again.conflicts == 1
+    assert store.list_conflicts(rerun.id)[0].action == "dropped"
+    assert store.trial_counts([cid])[cid].conflicts == 2
+    with pytest.raises(NotFound):
+        store.list_conflicts(10**6)
+
+
+def test_conflict_policy_drop_and_keep_first(store: SqlStore, queue: Queue) -> None:
+    cid, tid = _conflicted_trial(store, queue, "drop")
+    trial = store.get_trial(tid)
+    assert trial.state == "completed" and trial.dropped and trial.conflicts == 1
+    assert store.list_conflicts(tid)[0].action == "dropped"
+    assert store.best_trial(cid) is None
+    assert [t.conflicts for t in store.list_trials(cid)] == [1]
+
+    cid, tid = _conflicted_trial(store, queue, "keep_first")
+    trial = store.get_trial(tid)
+    assert trial.state == "completed" and not trial.dropped and trial.conflicts == 1
+    assert trial.metrics["ape"] == pytest.approx(METRICS["ape"])  # the conflict is not averaged
+    assert store.list_conflicts(tid)[0].action == "kept"
+    best = store.best_trial(cid)
+    assert best is not None and best.id == tid and best.conflicts == 1
+
+
+def test_a_conflict_before_the_trial_completes_keeps_it_dropped(
+    store: SqlStore, queue: Queue
+) -> None:
+    queue(store, 1, executions_per_trial=3, options={"conflicts": "drop"})
+    lease = store.take_lease("a", ANY_SIM)
+    assert lease is not None
+    store.record_execution(lease.job_id, lease.trial_id, 0, METRICS, "a")
+    assert store.record_execution(lease.job_id, lease.trial_id, 0, {**METRICS, "sol": 1.0,
+                                  "aol": 0.01}, "a") == "conflict"
+    for i in (1, 2):
+        store.record_execution(lease.job_id, lease.trial_id, i, METRICS, "a")
+    trial = store.get_trial(lease.trial_id)
+    assert trial.state == "completed" and trial.dropped  # completion did not undo the drop
 
 
 def test_report_errors(store: SqlStore, queue: Queue) -> None:
