@@ -97,6 +97,8 @@ class AgentStats:
     executions: int = 0
     recorded: int = 0
     duplicates: int = 0
+    #: duplicates whose result differed from the stored one (the server kept it as a conflict)
+    conflicts: int = 0
     report_retries: int = 0
     dropped: int = 0
     empty_pulls: int = 0
@@ -329,6 +331,12 @@ class Agent:
                 else:
                     if ack.status == "duplicate":
                         self.stats.duplicates += 1
+                    if ack.conflict:
+                        # Two runs of one execution (same seed) disagree: worth a look at the
+                        # robot; the server stored ours apart and decides what to do.
+                        self.stats.conflicts += 1
+                        log.warning("result %s/%s differs from the one the server recorded "
+                                    "first (kept as a conflict)", result.trial_id, result.index)
                     else:
                         self.stats.recorded += 1
                     return True

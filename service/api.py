@@ -60,7 +60,7 @@ from service.engine import (
 from service.http_guard import RequestGuard
 from service.pages import install_pages
 from service.settings import Settings, get_settings
-from service.storage import ExecutionRow, SqlStore, Store, TrialRow
+from service.storage import SqlStore, Store
 from tuner.registry import SYSTEMS, SystemSpec
 
 log = logging.getLogger(__name__)
@@ -84,6 +84,8 @@ class ProgressOut(BaseModel):
     trials_leased: int
     executions_recorded: int
     executions_total: int
+    #: conflicting second results stored for the campaign's executions (GET .../conflicts)
+    conflicts: int = 0
 
 
 class BestOut(BaseModel):
@@ -127,6 +129,8 @@ class CampaignOut(BaseModel):
     warm_from: list[int] = Field(default_factory=list)
     #: why the campaign completed before its budget (its stop rule), else None
     stop_reason: str | None = None
+    #: what a trial with a conflicting result gets: rerun, drop or keep_first
+    conflict_policy: Literal["rerun", "drop", "keep_first"] = "rerun"
 
 
 class ValidateIn(BaseModel):
@@ -173,6 +177,8 @@ class TrialOut(BaseModel):
     created_at: datetime
     updated_at: datetime
     completed_at: datetime | None
+    #: conflicting second results of its executions (GET .../trials/{id}/conflicts)
+    conflicts: int = 0
 
 
 class ExecutionOut(BaseModel):
@@ -190,6 +196,25 @@ class ExecutionOut(BaseModel):
     started_at: datetime | None
     finished_at: datetime | None
     recorded_at: datetime
+
+
+class ConflictOut(BaseModel):
+    """A second, different result reported for an execution already recorded: stored as
+    data, never in the trial's means."""
+
+    index: int
+    trial_id: int
+    #: the second result's metrics, as reported
+    metrics: dict[str, float | None]
+    agent: str
+    job_id: str | None
+    started_at: datetime | None
+    finished_at: datetime | None
+    recorded_at: datetime
+    #: what the campaign's conflict policy did: kept (the first result stands), dropped (the
+    #: trial), rerun (the trial was cancelled and its θ queued again as ``rerun_trial_id``)
+    action: Literal["kept", "dropped", "rerun"]
+    rerun_trial_id: int | None
 
 
 class AgentOut(BaseModel):
@@ -250,11 +275,12 @@ def _campaign_out(view: CampaignView) -> CampaignOut:
             trials_completed=p.trials_completed, budget=p.budget, fraction=p.fraction,
             trials_dropped=p.trials_dropped, trials_queued=p.trials_queued,
             trials_leased=p.trials_leased, executions_recorded=p.executions_recorded,
-            executions_total=p.executions_total,
+            executions_total=p.executions_total, conflicts=p.conflicts,
         ),
         best=_best_out(b), kind=c.kind, parent_id=c.parent_id,
         baseline=_best_out(view.baseline), improvement=view.improvement,
         warm_from=list(c.options.get("warm_from", [])), stop_reason=c.stop_reason,
+        conflict_policy=c.conflict_policy,
     )
 
 
@@ -306,9 +332,10 @@ def _report_json(data: dict[str, Any]) -> Response:
 # Python and letting FastAPI validate them again, which matters for 1,000-trial lists.
 _TRIALS = TypeAdapter(list[TrialOut])
 _EXECUTIONS = TypeAdapter(list[ExecutionOut])
+_CONFLICTS = TypeAdapter(list[ConflictOut])
 
 
-def _json(adapter: TypeAdapter[Any], rows: Sequence[TrialRow] | Sequence[ExecutionRow]) -> Response:
+def _json(adapter: TypeAdapter[Any], rows: Sequence[Any]) -> Response:
     models = adapter.validate_python(rows, from_attributes=True)
     return Response(adapter.dump_json(models), media_type="application/json")
 
@@ -611,6 +638,14 @@ def create_app(
     def list_executions(campaign_id: CampaignId, trial_id: TrialId) -> Response:
         """Executions recorded for a trial, by index."""
         return _json(_EXECUTIONS, eng.list_executions(campaign_id, trial_id))
+
+    @app.get("/api/campaigns/{campaign_id}/trials/{trial_id}/conflicts",
+             response_model=list[ConflictOut], tags=["campaigns"], dependencies=reading,
+             responses={**_READ_ERRORS, **_errors(404)})
+    def list_conflicts(campaign_id: CampaignId, trial_id: TrialId) -> Response:
+        """Second, different results reported for the trial's executions (by index, then
+        arrival), with what the campaign's conflict policy did about each."""
+        return _json(_CONFLICTS, eng.list_conflicts(campaign_id, trial_id))
 
     @app.post("/api/campaigns/{campaign_id}/validate", dependencies=mutating,
               response_model=ValidationOut, tags=["validation"],

@@ -63,6 +63,8 @@ class DispatchStats:
     jobs: int = 0
     reports: int = 0
     duplicates: int = 0
+    #: duplicates whose metrics differed (stored as conflicts)
+    conflicts: int = 0
     errors: dict[str, int] = field(default_factory=dict)
 
     def error(self, code: str) -> None:
@@ -321,6 +323,8 @@ class Dispatcher:
             return self._fail("internal", f"report_execution failed: {type(exc).__name__}: {exc}")
         if ack.status == "duplicate":
             self.stats.duplicates += 1
+        if ack.conflict:
+            self.stats.conflicts += 1
         return True, wire.encode(ack)
 
     def _agent_event(self, name: str, alive: bool) -> None:

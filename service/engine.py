@@ -98,12 +98,14 @@ from robot_agent.contract.messages import Capabilities, ExecutionResult, JobRequ
 from service.settings import Settings, get_settings
 from service.storage import (
     ACTIVE_STATUSES,
+    DEFAULT_CONFLICT_POLICY,
     TUNING,
     VALIDATION,
     WILDCARD,
     AgentRow,
     CampaignRow,
     Conflict,
+    ConflictRow,
     ExecutionRow,
     InvalidReport,
     Lease,
@@ -232,6 +234,12 @@ class CampaignSpec(BaseModel):
         "{'policy': 'adaptive', 'min': 2, 'max': executions_per_trial}: a trial gets more "
         "executions only while it could still be the best (tuner.executions)",
     )
+    conflicts: Literal["rerun", "drop", "keep_first"] = Field(
+        default=DEFAULT_CONFLICT_POLICY,
+        description="a trial one of whose executions got a second, different result: 'rerun' "
+        "(default: cancel it and queue its θ again, fresh seeds), 'drop' it (never the best), "
+        "or 'keep_first' (the first result stands); conflicts are stored and shown either way",
+    )
     stop: dict[str, Any] | None = Field(
         default=None,
         description="stop before the budget once gp-bo's expected improvement stayed below "
@@ -268,6 +276,8 @@ class Progress:
     budget: int
     executions_recorded: int
     executions_total: int
+    #: conflicting second results stored for the campaign's executions
+    conflicts: int = 0
 
     @property
     def fraction(self) -> float:
@@ -728,7 +738,8 @@ class Engine:
         Raises UnknownJob for a job id never handed out, InvalidReport for a report that does
         not belong to its job (or names a trial id this server never issued). A report after
         the lease expired is accepted while its execution is still missing, else acknowledged
-        as ``duplicate``.
+        as ``duplicate`` (with ``conflict`` true when its metrics differ from the stored ones:
+        the store keeps it as a conflict and applies the campaign's conflict policy).
         """
         trial_id = result.trial_id
         # This server's trial ids are decimal integers, sent in canonical form; on the wire
@@ -744,10 +755,13 @@ class Engine:
             result.agent, result.started_at, result.finished_at,
             now=self._clock(), extend_lease_seconds=self.settings.lease_seconds,
         )
-        if status == "recorded":
-            self.wake()  # the trial may have completed: let the worker refill now
+        if status != "duplicate":
+            # recorded: the trial may have completed; conflict: it may have been re-run or
+            # dropped. Either way let the worker refill now.
+            self.wake()
         return ResultAck(job_id=result.job_id, trial_id=result.trial_id, index=result.index,
-                         status=status)
+                         status="recorded" if status == "recorded" else "duplicate",
+                         conflict=status == "conflict")
 
     # -- campaigns (any thread) -------------------------------------------------------------
 
@@ -825,7 +839,7 @@ class Engine:
             if policy.max != spec.executions_per_trial:
                 raise SpecError("executions", f"the policy's {'max' if policy.adaptive else 'n'}"
                                 " must equal executions_per_trial (the most a trial runs)")
-        options: dict[str, Any] = {}
+        options: dict[str, Any] = {"conflicts": spec.conflicts}
         if spec.stop is not None:
             try:
                 rule = StopRule.parse(spec.stop)
@@ -1010,11 +1024,22 @@ class Engine:
 
     def list_executions(self, campaign_id: int, trial_id: int) -> list[ExecutionRow]:
         """Executions of a trial of that campaign (NotFound if either is unknown or unrelated)."""
+        self.trial_of(campaign_id, trial_id)
+        return self.store.list_executions(trial_id)
+
+    def list_conflicts(self, campaign_id: int, trial_id: int) -> list[ConflictRow]:
+        """Conflicting results of a trial of that campaign (NotFound as ``list_executions``)."""
+        self.trial_of(campaign_id, trial_id)
+        return self.store.list_conflicts(trial_id)
+
+    def trial_of(self, campaign_id: int, trial_id: int) -> TrialRow:
+        """Trial ``trial_id`` of campaign ``campaign_id`` (NotFound if either is unknown or
+        unrelated)."""
         self.store.get_campaign(campaign_id)
         trial = self.store.get_trial(trial_id)
         if trial.campaign_id != campaign_id:
             raise NotFound(f"trial {trial_id} not found in campaign {campaign_id}")
-        return self.store.list_executions(trial_id)
+        return trial
 
     def list_agents(self) -> list[AgentRow]:
         return self.store.list_agents()
@@ -1043,6 +1068,7 @@ def _progress(c: CampaignRow, n: TrialCounts) -> Progress:
         trials_completed=n.completed, trials_dropped=n.dropped, trials_queued=n.queued,
         trials_leased=n.leased, budget=c.budget, executions_recorded=n.executions,
         executions_total=(c.budget + (c.baseline is not None)) * c.executions_per_trial,
+        conflicts=n.conflicts,
     )
 
 

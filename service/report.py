@@ -56,6 +56,7 @@ from service.engine import (
 from service.storage import ACTIVE_STATUSES, VALIDATION, CampaignRow, ExecutionRow, TrialRow
 from tuner import analysis, importance, objectives, params_file
 from tuner.registry import SYSTEMS
+from tuner.spread import OUTLIER_Z, Spread, execution_spread
 from tuner.strategies import STRATEGY_NAMES
 
 TEMPLATES = Path(__file__).with_name("templates")
@@ -872,7 +873,7 @@ def campaign_report(
     # finished campaign, a page polling between two reports), the report is not rebuilt.
     p = view.progress
     key = (id(engine.store), c.id, c.status, c.updated_at, p.trials_completed, p.trials_queued,
-           p.trials_leased, p.trials_dropped, p.executions_recorded,
+           p.trials_leased, p.trials_dropped, p.executions_recorded, p.conflicts,
            None if view.best is None else view.best.trial_id,
            None if validation is None else (validation.validation.id, validation.status,
                                             validation.executions_recorded),
@@ -916,6 +917,11 @@ def _build_campaign_report(
     space = SYSTEMS.get(c.system).space
     best = view.best
     rows = _params_rows(space, None if best is None else best.params)
+    best_trial = None if best is None else next((t for t in trials if t.id == best.trial_id),
+                                                None)
+    spread = None if best is None else execution_spread(
+        [e.metrics.get(c.objective) for e in engine.store.list_executions(best.trial_id)])
+    check = best_check(c, completed, best_trial, spread)
 
     display: dict[str, str] = {
         "name": c.name, "id": str(c.id), "status": c.status, "system": c.system,
@@ -932,6 +938,8 @@ def _build_campaign_report(
         "best.seq": DASH if best is None else str(best.seq),
         "best.sse": DASH if best is None else fmt(best.metrics.get("sse")),
         "best.ape": DASH if best is None else fmt(best.metrics.get("ape")),
+        "progress.conflicts": str(view.progress.conflicts),
+        **check["display"],
     })
     for row in rows:
         display[f"param.{row['name']}"] = fmt(row["value"])
@@ -976,7 +984,7 @@ def _build_campaign_report(
         "can_validate": not active and best is not None and (
             validation is None or validation.status in ("cancelled", "failed")),
         "cancelled": c.status == "cancelled", "failed": c.status == "failed",
-        "has_error": bool(c.error),
+        "has_error": bool(c.error), **check["flags"],
     }
     return json_safe({
         "kind": "campaign",
@@ -984,7 +992,8 @@ def _build_campaign_report(
         "best": None if best is None else {
             "trial_id": best.trial_id, "seq": best.seq, "theta": best.theta,
             "params": best.params, "objective": best.objective, "value": best.value,
-            "metrics": best.metrics,
+            "metrics": best.metrics, "conflicts": check["raw"]["conflicts"],
+            "spread": check["raw"]["spread"],
         },
         "params": rows,
         "trials_table": trials_table(c, trials, space),
@@ -1005,6 +1014,68 @@ def _build_campaign_report(
     })
 
 
+def best_check(c: CampaignRow, completed: Sequence[TrialRow], best: TrialRow | None,
+               spread: Spread | None) -> dict[str, Any]:
+    """How far to trust the best trial: the spread of its executions' objective values, the
+    outlying ones (``tuner.spread``), whether it stays the best without them, and its
+    conflicts. ``display`` strings, ``flags`` and ``raw`` values for the campaign report."""
+    u = unit(c.objective)
+    name = c.objective.upper()
+    display = {"best.spread": DASH, "best.outliers": "", "best.conflicts": "0",
+               "best.conflict_text": ""}
+    flags = {"best_has_spread": False, "best_outlier": False, "best_conflicts": False}
+    raw: dict[str, Any] = {"conflicts": 0 if best is None else best.conflicts, "spread": None}
+    if best is not None and best.conflicts:
+        flags["best_conflicts"] = True
+        display["best.conflicts"] = str(best.conflicts)
+        display["best.conflict_text"] = (
+            f"Trial {best.seq} got {best.conflicts} conflicting result"
+            f"{'s' if best.conflicts > 1 else ''}: a second, different report of an execution it "
+            f"had already recorded (policy {c.conflict_policy}: the first result counts); see "
+            "the trial's page.")
+    if spread is None:
+        return {"display": display, "flags": flags, "raw": raw}
+    flags["best_has_spread"] = True
+    rel = spread.relative_range
+    n = sum(v is not None for v in spread.values)
+    display["best.spread"] = (
+        f"{fmt(spread.low)} .. {fmt(spread.high)} {u} over {n} executions "
+        f"(median {fmt(spread.median)}, MAD {fmt(spread.mad)}"
+        + ("" if rel is None else f", range {fmt_pct(rel)} of the median") + ")")
+    maximise = objectives.parse_objective(c.objective).maximise
+    others = [t.objective_value for t in completed
+              if t.id != best.id and not t.dropped and t.objective_value is not None]
+    runner_up = (max if maximise else min)(others) if others else None
+    still_best = None
+    if spread.mean_without is not None and runner_up is not None:
+        still_best = (spread.mean_without >= runner_up if maximise
+                      else spread.mean_without <= runner_up)
+    if spread.outliers:
+        flags["best_outlier"] = True
+        parts = [f"execution {i} ({name} {fmt(spread.values[i])} {u}, modified z "
+                 f"{spread.z[i]:+.1f})" for i in spread.outliers]
+        text = (f"Outlying: {'; '.join(parts)} is far from the trial's other executions "
+                f"(|modified z| > {OUTLIER_Z:g}, median and MAD). Without "
+                f"{'it' if len(parts) == 1 else 'them'} the trial's mean {name} is "
+                f"{fmt(spread.mean_without)} {u}")
+        if still_best is None:
+            text += "."
+        elif still_best:
+            text += f", still the best (next: {fmt(runner_up)} {u})."
+        else:
+            text += (f", which would NOT be the best (another trial has {fmt(runner_up)} {u}):"
+                     " this trial is best because of its outlying execution"
+                     f"{'' if len(parts) == 1 else 's'}; check it before using θ.")
+        display["best.outliers"] = text
+    raw["spread"] = {
+        "values": list(spread.values), "median": spread.median, "mad": spread.mad,
+        "low": spread.low, "high": spread.high, "z": list(spread.z),
+        "outliers": list(spread.outliers), "mean_without_outliers": spread.mean_without,
+        "still_best_without_outliers": still_best, "runner_up": runner_up,
+    }
+    return {"display": display, "flags": flags, "raw": raw}
+
+
 def _campaign_raw(view: CampaignView) -> dict[str, Any]:
     c, p = view.campaign, view.progress
     return {
@@ -1017,8 +1088,9 @@ def _campaign_raw(view: CampaignView) -> dict[str, Any]:
             "trials_completed": p.trials_completed, "budget": p.budget, "fraction": p.fraction,
             "trials_dropped": p.trials_dropped, "trials_queued": p.trials_queued,
             "trials_leased": p.trials_leased, "executions_recorded": p.executions_recorded,
-            "executions_total": p.executions_total,
+            "executions_total": p.executions_total, "conflicts": p.conflicts,
         },
+        "conflict_policy": c.conflict_policy,
     }
 
 
@@ -1365,15 +1437,23 @@ def trials_table(c: CampaignRow, trials: Sequence[TrialRow],
                 for f in METRIC_COLUMNS]
     columns += [{"key": "n_obs", "label": "observations per execution", "num": True},
                 {"key": "executions", "label": "executions", "num": True},
-                {"key": "note", "label": "dropped because", "num": False}]
+                {"key": "note", "label": "dropped because", "num": False},
+                {"key": "conflicts", "label": "conflicting results", "num": True}]
     rows = []
     for t in sorted(trials, key=lambda t: t.seq):
         status = trial_status(t)
+        note = ""
+        if status == "dropped":
+            # A conflict drops a trial only when no execution lacked observations.
+            note = DROP_REASON if not t.conflicts or t.metrics.get("aol") is None else (
+                "a conflicting result")
+        elif t.state == "cancelled" and t.conflicts:
+            note = "re-run: a conflicting result"
         rows.append([
             t.id, t.seq, status, *(_short(t.params.get(s.name)) for s in space.specs),
             *(_short(_finite(t.metrics.get(f))) for f in METRIC_COLUMNS),
             _short(_finite(t.metrics.get("n_obs"))),
-            t.executions_recorded, DROP_REASON if status == "dropped" else "",
+            t.executions_recorded, note, t.conflicts,
         ])
     return {"columns": columns, "rows": rows, "executions_per_trial": c.executions_per_trial}
 
@@ -1384,11 +1464,16 @@ def trial_report(engine: Engine, campaign_id: int, trial_id: int) -> dict[str, A
     executions = engine.list_executions(campaign_id, trial_id)
     c = engine.store.get_campaign(campaign_id)
     t = engine.store.get_trial(trial_id)
+    conflicts = engine.store.list_conflicts(trial_id) if t.conflicts else []
     space = SYSTEMS.get(c.system).space
     status = trial_status(t)
     empty = [e.index for e in executions if e.n_obs == 0]
     reason = ""
-    if status == "dropped":
+    if status == "dropped" and conflicts and not empty:
+        reason = ("Dropped: an execution got a second, different result (a conflict, below); "
+                  f"the campaign's conflict policy is {c.conflict_policy}, so the trial "
+                  "cannot be the best.")
+    elif status == "dropped":
         reason = (f"Dropped: execution{'s' if len(empty) > 1 else ''} "
                   f"{', '.join(str(i) for i in empty) or '?'} had no observations, so SOL "
                   "and AOL are undefined (paper Sec. IV-D); the trial is left out of the "
@@ -1399,6 +1484,12 @@ def trial_report(engine: Engine, campaign_id: int, trial_id: int) -> dict[str, A
         "objective_value": fmt(t.objective_value), "unit.objective": unit(c.objective),
         "executions": f"{t.executions_recorded} / {c.executions_per_trial}",
         "reason": reason, "updated": datetime.now(UTC).strftime("%H:%M:%S"),
+        "conflicts": str(len(conflicts)),
+        "conflict_reason": (
+            "Second reports of executions this trial had already recorded, with different "
+            "metrics: two runs of one execution (same seed) disagree, so one of them is wrong "
+            "or the robot is not deterministic. The first result is the one in the means; "
+            f"this campaign's conflict policy is {c.conflict_policy}."),
     }
     metrics = [{"key": f, "label": f.upper(), "unit": UNITS[f], "value": t.metrics.get(f),
                 "text": fmt(t.metrics.get(f))} for f in METRIC_COLUMNS]
@@ -1412,6 +1503,15 @@ def trial_report(engine: Engine, campaign_id: int, trial_id: int) -> dict[str, A
         "started_at": fmt_time(e.started_at), "finished_at": fmt_time(e.finished_at),
         "recorded_at": fmt_time(e.recorded_at), "empty": e.n_obs == 0,
     } for e in executions]
+    actions = {"kept": "kept (the first result counts)", "dropped": "trial dropped"}
+    conflict_rows = [{
+        "index": x.index, "agent": x.agent, "n_obs": int(x.metrics.get("n_obs") or 0),
+        "metrics": x.metrics,
+        **{f"{f}_text": fmt(x.metrics.get(f)) for f in METRIC_COLUMNS},
+        "recorded_at": fmt_time(x.recorded_at), "action": x.action,
+        "rerun_trial_id": x.rerun_trial_id,
+        "action_text": actions.get(x.action, f"re-run as trial id {x.rerun_trial_id}"),
+    } for x in conflicts]
     live = t.state in ("queued", "leased") and c.status in ACTIVE_STATUSES
     return json_safe({
         "kind": "trial",
@@ -1420,11 +1520,13 @@ def trial_report(engine: Engine, campaign_id: int, trial_id: int) -> dict[str, A
         "trial": {"id": t.id, "seq": t.seq, "state": t.state, "status": status,
                   "theta": t.theta, "params": t.params, "metrics": t.metrics,
                   "objective_value": t.objective_value, "dropped": t.dropped,
-                  "executions_recorded": t.executions_recorded},
+                  "executions_recorded": t.executions_recorded, "conflicts": t.conflicts},
         "params": rows, "metrics": metrics, "executions": execs, "units": UNITS,
+        "conflicts": conflict_rows,
         "display": display,
         "flags": {"live": live, "dropped": status == "dropped",
-                  "has_executions": bool(execs), "no_executions": not execs},
+                  "has_executions": bool(execs), "no_executions": not execs,
+                  "has_conflicts": bool(conflict_rows)},
         "figures": {},
         "urls": {"page": f"/campaigns/{c.id}/trials/{t.id}", "campaign": f"/campaigns/{c.id}",
                  "api": f"/api/campaigns/{c.id}/trials/{t.id}/report",

@@ -470,6 +470,10 @@ class ResultAck(_Message):
 
     ``status`` is ``recorded`` the first time, ``duplicate`` when (trial_id, index) was already
     stored (a retry, or another agent after a lease expiry); either way the agent is done with it.
+    ``conflict`` (optional, default false) is true with ``duplicate`` when the stored result
+    differs from this one: the server kept this one as a conflict, not in the trial's means.
+    It is a field, not a third status, so that a version-1 agent (whose decoder knows only the
+    two statuses) still takes the ack as final.
     """
 
     kind: Literal["result_ack"] = "result_ack"
@@ -477,6 +481,7 @@ class ResultAck(_Message):
     trial_id: Identifier
     index: Int = Field(ge=0, lt=MAX_EXECUTIONS)
     status: Literal["recorded", "duplicate"]
+    conflict: StrictBool = False
 
 
 class ErrorReply(_Message):

@@ -39,6 +39,15 @@ result (``campaigns.options["conflicts"]``; ``Store.record_execution``):
 - ``drop``: the trial is dropped (kept and shown, never the best, told to the tuner as dropped).
 - ``keep_first``: the first result stands; the conflict is only stored and shown."""
 
+
+
+def conflict_policy(options: Mapping[str, Any] | None) -> str:
+    """A campaign's conflict policy from its options (the default when none is stored: a
+    campaign created before conflicts were kept)."""
+    policy = (options or {}).get("conflicts", DEFAULT_CONFLICT_POLICY)
+    return policy if policy in CONFLICT_POLICIES else DEFAULT_CONFLICT_POLICY
+
+
 WILDCARD = "*"
 """A context list containing ``"*"`` means every context of that system."""
 
@@ -118,6 +127,11 @@ class CampaignRow:
     def baseline(self) -> list[float] | None:
         """θ of the baseline trial (the robot's current parameters), if the campaign has one."""
         return self.options.get("baseline")
+
+    @property
+    def conflict_policy(self) -> str:
+        """``rerun``, ``drop`` or ``keep_first`` (``DEFAULT_CONFLICT_POLICY``)."""
+        return conflict_policy(self.options)
 
     @property
     def is_validation(self) -> bool:

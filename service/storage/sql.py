@@ -23,8 +23,6 @@ from service.storage.base import Store
 from service.storage.records import (
     ACTIVE_STATUSES,
     CAMPAIGN_STATUSES,
-    CONFLICT_POLICIES,
-    DEFAULT_CONFLICT_POLICY,
     FIXED_STRATEGY,
     TERMINAL_STATUSES,
     TUNING,
@@ -42,6 +40,7 @@ from service.storage.records import (
     TrialCounts,
     TrialRow,
     UnknownJob,
+    conflict_policy,
 )
 from service.storage.schema import create_schema
 from service.storage.tables import (
@@ -236,12 +235,6 @@ def same_result(a: Mapping[str, Any], b: Mapping[str, Any]) -> bool:
         elif not math.isclose(float(x), float(y), rel_tol=SAME_RESULT_RTOL, abs_tol=0.0):
             return False
     return True
-
-
-def conflict_policy(options: Mapping[str, Any] | None) -> str:
-    """A campaign's conflict policy (``records.DEFAULT_CONFLICT_POLICY`` when not stored)."""
-    policy = (options or {}).get("conflicts", DEFAULT_CONFLICT_POLICY)
-    return policy if policy in CONFLICT_POLICIES else DEFAULT_CONFLICT_POLICY
 
 
 def _conflict_row(r: Any) -> ConflictRow:
