@@ -56,7 +56,7 @@ from service.engine import (
 from service.storage import ACTIVE_STATUSES, VALIDATION, CampaignRow, ExecutionRow, TrialRow
 from tuner import analysis, importance, objectives, params_file
 from tuner.registry import SYSTEMS
-from tuner.spread import OUTLIER_Z, Spread, execution_spread
+from tuner.spread import ALPHA, Spread, execution_spread
 from tuner.strategies import STRATEGY_NAMES
 
 TEMPLATES = Path(__file__).with_name("templates")
@@ -1052,10 +1052,11 @@ def best_check(c: CampaignRow, completed: Sequence[TrialRow], best: TrialRow | N
                       else spread.mean_without <= runner_up)
     if spread.outliers:
         flags["best_outlier"] = True
-        parts = [f"execution {i} ({name} {fmt(spread.values[i])} {u}, modified z "
-                 f"{spread.z[i]:+.1f})" for i in spread.outliers]
+        parts = [f"execution {i} ({name} {fmt(spread.values[i])} {u}, t = "
+                 f"{spread.t[i]:+.1f})" for i in spread.outliers]
         text = (f"Outlying: {'; '.join(parts)} is far from the trial's other executions "
-                f"(|modified z| > {OUTLIER_Z:g}, median and MAD). Without "
+                f"(|t| > {spread.limit:.1f}: outside the {100 * (1 - ALPHA):g}% prediction "
+                "interval of the others, tuner.spread). Without "
                 f"{'it' if len(parts) == 1 else 'them'} the trial's mean {name} is "
                 f"{fmt(spread.mean_without)} {u}")
         if still_best is None:
@@ -1069,7 +1070,7 @@ def best_check(c: CampaignRow, completed: Sequence[TrialRow], best: TrialRow | N
         display["best.outliers"] = text
     raw["spread"] = {
         "values": list(spread.values), "median": spread.median, "mad": spread.mad,
-        "low": spread.low, "high": spread.high, "z": list(spread.z),
+        "low": spread.low, "high": spread.high, "t": list(spread.t), "limit": spread.limit,
         "outliers": list(spread.outliers), "mean_without_outliers": spread.mean_without,
         "still_best_without_outliers": still_best, "runner_up": runner_up,
     }
