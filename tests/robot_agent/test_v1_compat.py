@@ -86,3 +86,30 @@ def test_a_version_1_agent_of_the_previous_release_completes_a_campaign(tmp_path
     assert done, output[-2000:]
     assert len(trials) == 3 and all(t.executions_recorded == 2 for t in trials)
     assert all(t.metrics["ape"] is not None for t in trials)
+
+
+def test_a_version_1_agent_takes_a_conflict_ack_as_final(tmp_path) -> None:
+    """The conflict signal is an optional field on a ``duplicate`` ack: the version-1 decoder
+    (which knows only ``recorded`` and ``duplicate``) accepts it, so an old agent is done with
+    the result instead of retrying it forever."""
+    from robot_agent.contract import messages as wire
+
+    old = _old_agent(tmp_path / "v1")
+    ack = wire.ResultAck(job_id="j1", trial_id="7", index=2, status="duplicate", conflict=True)
+    code = (
+        "import sys; sys.path.insert(0, sys.argv[1])\n"
+        "import service.protocol as p\n"
+        "assert p.__file__.startswith(sys.argv[1]), p.__file__\n"
+        "a = p.decode_result_ack(sys.argv[2].encode())\n"
+        "print(a.status, a.index)\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    out = subprocess.run([sys.executable, "-c", code, str(old), wire.encode(ack).decode()],
+                         cwd=old, env=env, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["duplicate", "2"]
+    # A third status would not have been: the old decoder refuses it.
+    bad = wire.encode(ack).decode().replace('"duplicate"', '"conflict"')
+    out = subprocess.run([sys.executable, "-c", code, str(old), bad], cwd=old, env=env,
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode != 0 and "ProtocolError" in out.stderr
