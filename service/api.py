@@ -61,7 +61,7 @@ from service.http_guard import RequestGuard
 from service.pages import install_pages
 from service.settings import Settings, get_settings
 from service.storage import SqlStore, Store
-from tuner.registry import SYSTEMS, SystemSpec
+from tuner.registry import CONTEXT_PATTERN, SYSTEMS, SystemSpec
 
 log = logging.getLogger(__name__)
 
@@ -289,6 +289,49 @@ def _best_out(b: Any) -> BestOut | None:
         trial_id=b.trial_id, seq=b.seq, theta=b.theta, params=b.params,
         objective=b.objective, value=b.value, metrics=b.metrics,
     )
+
+
+def context_schemas() -> dict[str, list[dict[str, Any]]]:
+    """The OpenAPI alternatives of ``CampaignSpec.model`` and ``.context`` from the systems
+    registered now (built-in and declared in files): the enum of their names, a pattern for
+    logged contexts when a system takes them (``open_contexts``), or null.
+
+    ``model`` is the context of a system whose contexts are models (sim); ``context`` takes
+    every system's contexts (``Engine.validate_spec`` accepts a model there too).
+    """
+    out: dict[str, list[dict[str, Any]]] = {}
+    for field, systems in (("model", [s for s in SYSTEMS if s.context_label == "model"]),
+                           ("context", list(SYSTEMS))):
+        names = list(dict.fromkeys(c for s in systems for c in s.contexts))
+        branches: list[dict[str, Any]] = []
+        if names:
+            branches.append({"type": "string", "enum": names})
+        if any(s.open_contexts for s in systems):
+            branches.append({
+                "type": "string", "pattern": CONTEXT_PATTERN, "maxLength": 32,
+                "description": "a logged context (recordings), accepted when a registered "
+                "replay agent serves it"})
+        out[field] = [*branches, {"type": "null"}]
+    return out
+
+
+def _enumerate_contexts(app: FastAPI) -> None:
+    """Make the OpenAPI document list the systems' models and contexts as of now (the app's
+    build: systems from files are registered before it)."""
+    schemas = context_schemas()
+    build = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            doc = build()  # caches itself in app.openapi_schema; patched in place once
+            props = doc["components"]["schemas"]["CampaignSpec"]["properties"]
+            for field, branches in schemas.items():
+                kept = {k: v for k, v in props[field].items()
+                        if k not in ("anyOf", "type", "maxLength")}
+                props[field] = {**kept, "anyOf": branches}
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
 
 
 def _system_out(s: SystemSpec) -> dict[str, Any]:
@@ -756,4 +799,5 @@ def create_app(
         return JSONResponse(body.model_dump(), status_code=status.HTTP_503_SERVICE_UNAVAILABLE)
 
     install_pages(app, eng)
+    _enumerate_contexts(app)
     return app

@@ -343,3 +343,55 @@ def test_baseline_through_rest(client: TestClient) -> None:
     out = r.json()
     assert out["baseline"] is None and out["improvement"] is None and out["warm_from"] == []
     assert out["progress"]["executions_total"] == (3 + 1) * 2  # the baseline is on top
+
+
+FLOOR = """
+[system]
+name = "floor_enum"
+description = "declared in a file"
+contexts = ["warehouse", "office-night"]
+has_ground_truth = false
+state = "planar"
+
+[filter]
+rate_hz = 100.0
+max_accel = [1.5, 1.5, 3.0]
+
+[[parameter]]
+name = "gain"
+unit = "1"
+low = 0.1
+high = 2.0
+type = "float"
+current = 1.0
+"""
+
+
+def test_openapi_enumerates_every_systems_models_and_contexts(
+    app_settings: Settings, tmp_path
+) -> None:
+    from tuner.registry import SYSTEMS
+    from tuner.system_file import register_system_files
+
+    path = tmp_path / "floor.toml"
+    path.write_text(FLOOR)
+    register_system_files([path])
+    try:
+        app = create_app(app_settings, start_engine=False)
+    finally:
+        SYSTEMS.unregister("floor_enum")  # registered at build time is what the app keeps
+    with TestClient(app) as c:
+        props = c.get("/openapi.json").json()["components"]["schemas"]["CampaignSpec"][
+            "properties"]
+        model, context = props["model"]["anyOf"], props["context"]["anyOf"]
+        assert model == [{"type": "string", "enum": ["DN", "DNR", "DNRC"]}, {"type": "null"}]
+        enum = context[0]["enum"]
+        assert enum[:3] == ["DN", "DNR", "DNRC"]
+        assert {"carpet", "concrete", "clear", "clutter", "warehouse", "office-night"} <= set(enum)
+        # vo and lo also take logged contexts: a pattern says which names can be one.
+        assert context[1]["pattern"].startswith("^") and context[-1] == {"type": "null"}
+        # What the document enumerates is what the server accepts, and nothing outside it.
+        body = {**BODY}
+        assert c.post("/api/campaigns", json={**body, "model": "DNR"}).status_code == 201
+        r = c.post("/api/campaigns", json={**body, "model": "XYZ"})
+        assert r.status_code == 422 and r.json()["detail"][0]["loc"][-1] == "model"
