@@ -26,163 +26,20 @@ import argparse
 import json
 import os
 import platform
-import signal
-import socket
-import statistics
-import subprocess
-import sys
 import tempfile
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-import httpx
 import zenoh
 from sqlalchemy import create_engine, text
 
 from robot_agent.contract import messages as wire
 from robot_agent.contract.zenoh_config import zenoh_config
-from service.storage.testing import temporary_schema
+from service.loadtest import Fleet, database, free_port, percentiles, wait_for
 
-REPO = Path(__file__).resolve().parents[1]
-POSTGRES_URL = os.environ.get(
-    "APETUNE_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test"
-)
 METRICS = wire.Metrics(sse=0.1, ape=0.01, sol=100.0, aol=1.0, n_obs=100)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(predicate: Callable[[], Any], timeout: float, what: str) -> Any:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.05)
-    raise RuntimeError(f"timed out waiting for {what}")
-
-
-def percentiles(samples: list[float]) -> dict[str, float]:
-    ms = sorted(s * 1000 for s in samples)
-    q = statistics.quantiles(ms, n=100, method="inclusive")
-    return {
-        "n": len(ms),
-        "p50": round(q[49], 3),
-        "p99": round(q[98], 3),
-        "mean": round(statistics.fmean(ms), 3),
-    }
-
-
-@contextmanager
-def database(kind: str, workdir: Path) -> Iterator[str]:
-    if kind == "sqlite":
-        yield f"sqlite:///{workdir / 'bench.db'}"
-        return
-    with temporary_schema(POSTGRES_URL, "apetune_bench") as url:
-        yield url
-
-
-class Fleet:
-    """A server process and agent processes on one database (cleaned up by ``close``)."""
-
-    def __init__(self, db_url: str, workdir: Path) -> None:
-        self.db_url = db_url
-        self.workdir = workdir
-        self.http = f"127.0.0.1:{free_port()}"
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
-        self.env = {
-            **os.environ,
-            "PYTHONPATH": str(REPO),
-            "APETUNE_DATABASE_URL": db_url,
-            "APETUNE_ENGINE_TICK_SECONDS": "0.05",
-            "APETUNE_AGENT_BACKOFF_MIN_SECONDS": "0.05",
-            "APETUNE_LEASE_SECONDS": "60",
-            "APETUNE_MAX_PARALLEL_TRIALS": "64",
-        }
-        self.procs: list[subprocess.Popen] = []
-        self.server = self._spawn(
-            "server", ["server", "--http", self.http, "--zenoh", self.endpoint]
-        )
-        wait_for(self._healthy, 60, "the server")
-
-    def _spawn(self, name: str, args: list[str]) -> subprocess.Popen:
-        out = (self.workdir / f"{name}-{len(self.procs)}.log").open("w")
-        p = subprocess.Popen(
-            [sys.executable, "-m", "service.cli", *args],
-            cwd=REPO,
-            env=self.env,
-            stdout=out,
-            stderr=subprocess.STDOUT,
-        )
-        self.procs.append(p)
-        return p
-
-    def _healthy(self) -> bool:
-        if self.server.poll() is not None:
-            raise RuntimeError("server exited; see its log in " + str(self.workdir))
-        try:
-            return httpx.get(f"http://{self.http}/api/health", timeout=1).status_code == 200
-        except httpx.HTTPError:
-            return False
-
-    def campaign(self, **spec: Any) -> int:
-        body = {
-            "name": "bench",
-            "system": "sim",
-            "model": "DN",
-            "objective": "ape",
-            "strategy": "random",
-            **spec,
-        }
-        r = httpx.post(f"http://{self.http}/api/campaigns", json=body, timeout=10)
-        r.raise_for_status()
-        return r.json()["id"]
-
-    def status(self, cid: int) -> dict[str, Any]:
-        return httpx.get(f"http://{self.http}/api/campaigns/{cid}", timeout=10).json()
-
-    def agents(self, n: int) -> list[str]:
-        names = [f"bench-{i}" for i in range(n)]
-        for name in names:
-            self._spawn(
-                name,
-                [
-                    "agent",
-                    "--robot",
-                    "trivial",
-                    "--name",
-                    name,
-                    "--connect",
-                    self.endpoint,
-                    "--max-backoff",
-                    "0.2",
-                ],
-            )
-
-        def online() -> bool:
-            rows = httpx.get(f"http://{self.http}/api/agents", timeout=10).json()
-            return {a["name"] for a in rows if a["online"]} >= set(names)
-
-        wait_for(online, 90, "the agents")
-        return names
-
-    def close(self) -> None:
-        for p in reversed(self.procs):
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        for p in self.procs:
-            try:
-                p.wait(20)
-            except subprocess.TimeoutExpired:
-                p.kill()
 
 
 def round_trips(fleet: Fleet, trials: int) -> dict[str, Any]:
