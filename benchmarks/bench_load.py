@@ -140,7 +140,8 @@ def store_path(db_url: str, trials: int) -> dict[str, Any]:
             budget=trials, executions_per_trial=EXECUTIONS, parallel_trials=trials, seed=0,
         ))
         theta = [0.1] * 6
-        store.add_trials(c.id, [(theta, {"x": 0.0})] * trials)
+        # Distinct θ: the store refuses the same θ twice in flight.
+        store.add_trials(c.id, [([0.1 + 1e-4 * k] * 6, {"x": 0.0}) for k in range(trials)])
         lease_s, report_s, lease_n, report_n = [], [], [], []
         while True:
             statements[0] = 0

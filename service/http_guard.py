@@ -8,6 +8,11 @@
    127.0.0.1 (DNS rebinding) cannot read or drive the API. 400 otherwise.
 2. **Token** (``api_token`` set): mutating requests, and with ``api_protect_reads`` every
    request except ``/api/health`` and ``/static``, need ``Authorization: Bearer <token>``. 401.
+   A browser cannot send that header when it navigates, so a page (``GET`` of a path outside
+   ``/api``, ``/docs`` and ``/openapi.json``) refused for want of it is answered with the
+   401 *unlock page* (``static/unlock.html``, no data of the server's): it asks for the token,
+   keeps it in the tab's ``sessionStorage`` and fetches the page again with the header
+   (``static/unlock.js``); the page's own requests then carry it (``static/report.js``).
 3. **Origin** (mutating, no token): a browser's ``Sec-Fetch-Site`` must be ``same-origin`` or
    ``none`` and its ``Origin`` the server's own; programs that send neither pass. 403: a form or
    ``fetch`` on another site cannot cancel a campaign.
@@ -36,10 +41,11 @@ import json
 import re
 import secrets
 from collections.abc import Iterable
+from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from pydantic import SecretStr
 from starlette.datastructures import Headers
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -60,6 +66,16 @@ CONTENT_SECURITY_POLICY = (
     "img-src 'self' data: blob:; font-src 'self' data:; connect-src 'self'; "
     "object-src 'none'; base-uri 'none'; frame-ancestors 'none'; form-action 'self'"
 )
+
+#: Paths that are documents for programs, not pages: refused with JSON like the API.
+_NOT_PAGES = ("/api", "/docs", "/openapi.json", "/static/")
+_UNLOCK_PAGE = (Path(__file__).with_name("static") / "unlock.html").read_bytes()
+
+
+def is_page(path: str) -> bool:
+    """Whether ``path`` is one of the web report's pages (``service.pages``)."""
+    return not path.startswith(_NOT_PAGES)
+
 
 _SECURITY_HEADERS: tuple[tuple[bytes, bytes], ...] = (
     (b"x-content-type-options", b"nosniff"),
@@ -235,6 +251,11 @@ class RequestGuard:
         path: str = scope.get("path", "")
         protected = mutating or (s.api_protect_reads and not path.startswith(OPEN_PATHS))
         if s.api_token is not None and protected and not token_ok(s, headers.get("authorization")):
+            if not mutating and is_page(path):
+                page = Response(_UNLOCK_PAGE, status_code=401, media_type="text/html",
+                                headers={"Cache-Control": "no-store"})
+                await page(scope, receive, _without_body(send) if method == "HEAD" else send)
+                return
             await refuse(401, {"detail": "missing or invalid bearer token"},
                          **{"WWW-Authenticate": "Bearer"})
             return

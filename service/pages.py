@@ -70,11 +70,20 @@ def _html_stream(parts: Iterator[str]) -> StreamingResponse:
 
 
 def install_pages(app: FastAPI, engine: Engine) -> None:
-    """Add the pages, the static files and an HTML 404 for non-API paths to ``app``."""
+    """Add the pages, the static files and an HTML 404 for non-API paths to ``app``.
+
+    With an API token set, every page's data says so (``auth.token``): report.js then shows
+    the token fields from the start and sends the token with each request (with
+    ``api_protect_reads`` the pages themselves are reached through the guard's unlock page).
+    """
+    auth = {"token": engine.settings.api_token is not None}
+
+    def with_auth(data: Any) -> dict[str, Any]:
+        return {**data, "auth": auth}
 
     @app.get("/", response_class=HTMLResponse, include_in_schema=False)
     def index() -> HTMLResponse:
-        return HTMLResponse(report.render("index.html", report.index_report(engine)))
+        return HTMLResponse(report.render("index.html", with_auth(report.index_report(engine))))
 
     @app.get("/campaigns/{campaign_id}", response_class=HTMLResponse, include_in_schema=False)
     def campaign_page(campaign_id: str) -> Response:
@@ -90,7 +99,7 @@ def install_pages(app: FastAPI, engine: Engine) -> None:
             return RedirectResponse(f"/campaigns/{c.parent_id}#validation", status_code=303)
         title = f"Campaign {c.id}: {c.name} · APE Tuner"
         return _html_stream(report.render_stream(
-            "campaign.html", title, lambda: report.campaign_report(engine, cid)))
+            "campaign.html", title, lambda: with_auth(report.campaign_report(engine, cid))))
 
     @app.get("/campaigns/{campaign_id}/trials/{trial_id}", response_class=HTMLResponse,
              include_in_schema=False)
@@ -103,7 +112,7 @@ def install_pages(app: FastAPI, engine: Engine) -> None:
             data = report.trial_report(engine, cid, tid)
         except NotFound:
             return not_found(f"Campaign {cid} has no trial {tid}.")
-        return HTMLResponse(report.render("trial.html", data),
+        return HTMLResponse(report.render("trial.html", with_auth(data)),
                             headers={"Cache-Control": "no-store"})
 
     @app.get("/compare", response_class=HTMLResponse, include_in_schema=False)
@@ -113,7 +122,8 @@ def install_pages(app: FastAPI, engine: Engine) -> None:
         margin: Annotated[float, Query(gt=0, lt=10)] = report.DEFAULT_MARGIN,
     ) -> Response:
         if a is None and b is None:
-            return HTMLResponse(report.render("index.html", report.index_report(engine)))
+            return HTMLResponse(report.render("index.html",
+                                              with_auth(report.index_report(engine))))
         ia, ib = _parse_id(a), _parse_id(b)
         if ia is None or ib is None:
             return not_found("Compare needs two campaign ids: /compare?a=1&b=2.", 400)
@@ -132,7 +142,8 @@ def install_pages(app: FastAPI, engine: Engine) -> None:
             labels.append(report.label(c.objective, c.id))
         title = f"{labels[0]} vs {labels[1]} · APE Tuner"
         return _html_stream(report.render_stream(
-            "compare.html", title, lambda: report.compare_report(engine, ia, ib, margin=margin)))
+            "compare.html", title,
+            lambda: with_auth(report.compare_report(engine, ia, ib, margin=margin))))
 
     @app.get("/static/plotly.min.js", include_in_schema=False)
     def plotly_js(request: Request) -> Response:

@@ -12,7 +12,11 @@
  *   data-validate="url"        a button that POSTs {executions: data-executions} to url
  *   data-action="url"          a button that POSTs {} to url (cancel)
  *   data-create-campaign       the form of POST /api/campaigns
- *   data-token                 the API token, kept in sessionStorage for the tab's session
+ *   data-token                 the API token, kept in sessionStorage for the tab's session;
+ *                              every request of the page sends it (Authorization: Bearer),
+ *                              and with data.auth.token the token fields show from the start
+ *   data-download              a link (or, on a form, its GET) fetched with the token and
+ *                              saved as a file, when a token is set; a plain link otherwise
  * window.apeReport tells tests when the figures are drawn (ready, readyAt = performance.now();
  * plotlyAt: when plotly.js was there to draw with).
  */
@@ -249,7 +253,7 @@
   }
 
   function poll() {
-    fetch(state.data.urls.api, { cache: "no-store", headers: { Accept: "application/json" } })
+    fetch(state.data.urls.api, { cache: "no-store", headers: authHeaders({ Accept: "application/json" }) })
       .then(function (r) { if (!r.ok) { throw new Error("HTTP " + r.status); } return r.json(); })
       .then(function (d) {
         // A reload would lose what is typed into the create form: then the list waits.
@@ -267,9 +271,13 @@
     try { return window.sessionStorage.getItem(TOKEN_KEY) || ""; } catch (e) { return ""; }
   }
 
-  function post(url, body) {
-    var headers = { "Content-Type": "application/json", Accept: "application/json" };
+  function authHeaders(headers) {
     if (token()) { headers.Authorization = "Bearer " + token(); }
+    return headers;
+  }
+
+  function post(url, body) {
+    var headers = authHeaders({ "Content-Type": "application/json", Accept: "application/json" });
     return fetch(url, { method: "POST", headers: headers, body: JSON.stringify(body) })
       .then(function (r) {
         return r.text().then(function (text) {
@@ -418,6 +426,50 @@
     });
   }
 
+  // Downloads with the token: a plain link cannot send a header, so fetch and save the file.
+  function download(url, el) {
+    var message = el.parentNode.querySelector("[data-download-message]");
+    fetch(url, { cache: "no-store", headers: authHeaders({}) }).then(function (r) {
+      if (!r.ok) {
+        return r.text().then(function (text) {
+          var parsed; try { parsed = JSON.parse(text); } catch (e) { parsed = { detail: text }; }
+          throw new Error(refusal({ status: r.status, body: parsed }));
+        });
+      }
+      var cd = r.headers.get("Content-Disposition") || "";
+      var m = /filename="?([^";]+)"?/.exec(cd);
+      return r.blob().then(function (blob) {
+        var a = document.createElement("a");
+        a.href = URL.createObjectURL(blob);
+        a.download = m ? m[1] : (url.split("?")[0].split("/").pop() || "download");
+        document.body.appendChild(a); a.click(); document.body.removeChild(a);
+        setTimeout(function () { URL.revokeObjectURL(a.href); }, 10000);
+        if (message) { message.textContent = ""; }
+      });
+    }).catch(function (err) {
+      if (message) { message.textContent = String(err.message || err); }
+    });
+  }
+
+  each("a[data-download]", function (el) {
+    el.addEventListener("click", function (ev) {
+      if (!token()) { return; }  // no token: the browser follows the link as ever
+      ev.preventDefault();
+      download(el.getAttribute("href"), el);
+    });
+  });
+  each("form[data-download]", function (form) {
+    form.addEventListener("submit", function (ev) {
+      if (!token()) { return; }
+      ev.preventDefault();
+      var query = new URLSearchParams(new FormData(form)).toString();
+      download(form.getAttribute("action") + "?" + query, form);
+    });
+  });
+  if (state.data.auth && state.data.auth.token) {
+    each("[data-token-box]", function (el) { el.hidden = false; });
+  }
+
   each("[data-token]", function (el) {
     el.value = token();
     el.addEventListener("input", function () {
@@ -442,7 +494,7 @@
       if (!el.open) { return; }
       var url = state.data.urls && state.data.urls.parameters;
       var load = !url ? Promise.resolve() :
-        fetch(url, { cache: "no-store", headers: { Accept: "application/json" } })
+        fetch(url, { cache: "no-store", headers: authHeaders({ Accept: "application/json" }) })
           .then(function (r) { if (!r.ok) { throw new Error("HTTP " + r.status); } return r.json(); })
           .then(function (p) { state.lazyFigures = p.figures || {}; });
       load.then(function () { return apply(state.data); })
