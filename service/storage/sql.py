@@ -908,7 +908,8 @@ class SqlStore(Store):
                     done = (self._recorded_indices(s, trial.id) if n_recorded else set())
                     missing = [i for i in range(_target(trial, campaign)) if i not in done]
                     if not missing:
-                        self._complete_trial(s, trial.id, campaign.objective, now)
+                        self._complete_trial(s, trial.id, campaign.objective, now,
+                                             bool(trial.dropped))
                         continue
                     flipped = s.execute(_FLIP_TO_LEASED, {"b_trial_id": trial.id, "b_now": now},
                                         execution_options={"synchronize_session": False}
@@ -1024,7 +1025,8 @@ class SqlStore(Store):
                         if expires > lease.expires_at:
                             s.execute(_EXTEND_LEASE, {"b_job_id": job_id, "b_expires_at": expires})
                 if len(done) >= n_exec and trial.state not in ("completed", "cancelled"):
-                    self._complete_trial(s, trial_id, campaign.objective, now)
+                    self._complete_trial(s, trial_id, campaign.objective, now,
+                                         bool(trial.dropped))
                 return "recorded"
 
         try:
@@ -1086,13 +1088,14 @@ class SqlStore(Store):
         return action
 
     @staticmethod
-    def _complete_trial(s: Session, trial_id: int, objective: str, now: datetime) -> None:
-        """Store a trial's means and end its leases (the caller holds the trial's lock)."""
+    def _complete_trial(s: Session, trial_id: int, objective: str, now: datetime,
+                        dropped_before: bool = False) -> None:
+        """Store a trial's means and end its leases (the caller holds the trial's lock).
+        ``dropped_before``: the trial was dropped for a conflict (policy ``drop``) before it
+        completed, and stays dropped."""
         rows = [_Metrics(m) for m in s.scalars(_TRIAL_EXECUTION_METRICS, {"trial_id": trial_id})]
         means, dropped = trial_means(rows)
-        # A trial dropped for a conflict (policy ``drop``) before it completed stays dropped.
-        dropped = dropped or bool(s.scalar(select(TrialModel.dropped)
-                                           .where(TrialModel.id == trial_id)))
+        dropped = dropped or dropped_before
         raw = means.get(objective)
         s.execute(_COMPLETE_TRIAL, {
             "b_trial_id": trial_id, "b_metrics": means, "b_dropped": dropped, "b_now": now,
