@@ -62,13 +62,10 @@ from service.pages import install_pages
 from service.settings import Settings, get_settings
 from service.storage import (
     DEFAULT_FAILURE_RETRIES,
-    ExecutionRow,
-    FailureRow,
     SqlStore,
     Store,
-    TrialRow,
 )
-from tuner.registry import SYSTEMS, SystemSpec
+from tuner.registry import CONTEXT_PATTERN, SYSTEMS, SystemSpec
 
 log = logging.getLogger(__name__)
 
@@ -93,6 +90,8 @@ class ProgressOut(BaseModel):
     executions_total: int
     #: trials dropped by the failure rule (an execution kept failing; in trials_dropped too)
     trials_failed: int = 0
+    #: conflicting second results stored for the campaign's executions (GET .../conflicts)
+    conflicts: int = 0
 
 
 class BestOut(BaseModel):
@@ -138,6 +137,8 @@ class CampaignOut(BaseModel):
     stop_reason: str | None = None
     #: the failure rule: a failed execution is re-run this many times, then its trial fails
     failure_retries: int = DEFAULT_FAILURE_RETRIES
+    #: what a trial with a conflicting result gets: rerun, drop or keep_first
+    conflict_policy: Literal["rerun", "drop", "keep_first"] = "rerun"
 
 
 class ValidateIn(BaseModel):
@@ -187,6 +188,8 @@ class TrialOut(BaseModel):
     #: dropped by the failure rule: an execution failed more often than the campaign allows
     #: (``GET .../failures`` says why); then no metric is defined
     failed: bool = False
+    #: conflicting second results of its executions (GET .../trials/{id}/conflicts)
+    conflicts: int = 0
 
 
 class FailureOut(BaseModel):
@@ -224,6 +227,25 @@ class ExecutionOut(BaseModel):
     started_at: datetime | None
     finished_at: datetime | None
     recorded_at: datetime
+
+
+class ConflictOut(BaseModel):
+    """A second, different result reported for an execution already recorded: stored as
+    data, never in the trial's means."""
+
+    index: int
+    trial_id: int
+    #: the second result's metrics, as reported
+    metrics: dict[str, float | None]
+    agent: str
+    job_id: str | None
+    started_at: datetime | None
+    finished_at: datetime | None
+    recorded_at: datetime
+    #: what the campaign's conflict policy did: kept (the first result stands), dropped (the
+    #: trial), rerun (the trial was cancelled and its θ queued again as ``rerun_trial_id``)
+    action: Literal["kept", "dropped", "rerun"]
+    rerun_trial_id: int | None
 
 
 class AgentOut(BaseModel):
@@ -285,11 +307,13 @@ def _campaign_out(view: CampaignView) -> CampaignOut:
             trials_dropped=p.trials_dropped, trials_queued=p.trials_queued,
             trials_leased=p.trials_leased, executions_recorded=p.executions_recorded,
             executions_total=p.executions_total, trials_failed=p.trials_failed,
+            conflicts=p.conflicts,
         ),
         best=_best_out(b), kind=c.kind, parent_id=c.parent_id,
         baseline=_best_out(view.baseline), improvement=view.improvement,
         warm_from=list(c.options.get("warm_from", [])), stop_reason=c.stop_reason,
         failure_retries=c.failure_retries,
+        conflict_policy=c.conflict_policy,
     )
 
 
@@ -298,6 +322,49 @@ def _best_out(b: Any) -> BestOut | None:
         trial_id=b.trial_id, seq=b.seq, theta=b.theta, params=b.params,
         objective=b.objective, value=b.value, metrics=b.metrics,
     )
+
+
+def context_schemas() -> dict[str, list[dict[str, Any]]]:
+    """The OpenAPI alternatives of ``CampaignSpec.model`` and ``.context`` from the systems
+    registered now (built-in and declared in files): the enum of their names, a pattern for
+    logged contexts when a system takes them (``open_contexts``), or null.
+
+    ``model`` is the context of a system whose contexts are models (sim); ``context`` takes
+    every system's contexts (``Engine.validate_spec`` accepts a model there too).
+    """
+    out: dict[str, list[dict[str, Any]]] = {}
+    for field, systems in (("model", [s for s in SYSTEMS if s.context_label == "model"]),
+                           ("context", list(SYSTEMS))):
+        names = list(dict.fromkeys(c for s in systems for c in s.contexts))
+        branches: list[dict[str, Any]] = []
+        if names:
+            branches.append({"type": "string", "enum": names})
+        if any(s.open_contexts for s in systems):
+            branches.append({
+                "type": "string", "pattern": CONTEXT_PATTERN, "maxLength": 32,
+                "description": "a logged context (recordings), accepted when a registered "
+                "replay agent serves it"})
+        out[field] = [*branches, {"type": "null"}]
+    return out
+
+
+def _enumerate_contexts(app: FastAPI) -> None:
+    """Make the OpenAPI document list the systems' models and contexts as of now (the app's
+    build: systems from files are registered before it)."""
+    schemas = context_schemas()
+    build = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            doc = build()  # caches itself in app.openapi_schema; patched in place once
+            props = doc["components"]["schemas"]["CampaignSpec"]["properties"]
+            for field, branches in schemas.items():
+                kept = {k: v for k, v in props[field].items()
+                        if k not in ("anyOf", "type", "maxLength")}
+                props[field] = {**kept, "anyOf": branches}
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
 
 
 def _system_out(s: SystemSpec) -> dict[str, Any]:
@@ -342,10 +409,10 @@ def _report_json(data: dict[str, Any]) -> Response:
 _TRIALS = TypeAdapter(list[TrialOut])
 _EXECUTIONS = TypeAdapter(list[ExecutionOut])
 _FAILURES = TypeAdapter(list[FailureOut])
+_CONFLICTS = TypeAdapter(list[ConflictOut])
 
 
-def _json(adapter: TypeAdapter[Any],
-          rows: Sequence[TrialRow] | Sequence[ExecutionRow] | Sequence[FailureRow]) -> Response:
+def _json(adapter: TypeAdapter[Any], rows: Sequence[Any]) -> Response:
     models = adapter.validate_python(rows, from_attributes=True)
     return Response(adapter.dump_json(models), media_type="application/json")
 
@@ -656,6 +723,13 @@ def create_app(
         """Failed attempts of a trial's executions (code, one-line reason, output tail), by
         index then attempt; a failed execution has no metrics and is not in /executions."""
         return _json(_FAILURES, eng.list_failures(campaign_id, trial_id))
+    @app.get("/api/campaigns/{campaign_id}/trials/{trial_id}/conflicts",
+             response_model=list[ConflictOut], tags=["campaigns"], dependencies=reading,
+             responses={**_READ_ERRORS, **_errors(404)})
+    def list_conflicts(campaign_id: CampaignId, trial_id: TrialId) -> Response:
+        """Second, different results reported for the trial's executions (by index, then
+        arrival), with what the campaign's conflict policy did about each."""
+        return _json(_CONFLICTS, eng.list_conflicts(campaign_id, trial_id))
 
     @app.post("/api/campaigns/{campaign_id}/validate", dependencies=mutating,
               response_model=ValidationOut, tags=["validation"],
@@ -766,4 +840,5 @@ def create_app(
         return JSONResponse(body.model_dump(), status_code=status.HTTP_503_SERVICE_UNAVAILABLE)
 
     install_pages(app, eng)
+    _enumerate_contexts(app)
     return app

@@ -68,6 +68,8 @@ class DispatchStats:
     failures: int = 0
     renewals: int = 0
     duplicates: int = 0
+    #: duplicates whose metrics differed (stored as conflicts)
+    conflicts: int = 0
     errors: dict[str, int] = field(default_factory=dict)
 
     def error(self, code: str) -> None:
@@ -332,6 +334,8 @@ class Dispatcher:
             self.stats.duplicates += 1
         elif result.failure is not None:
             self.stats.failures += 1
+        if ack.conflict:
+            self.stats.conflicts += 1
         return True, wire.encode(ack)
 
     def _serve_renew(self, data: bytes | None) -> tuple[bool, bytes]:

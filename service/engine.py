@@ -102,6 +102,7 @@ from robot_agent.contract.messages import Capabilities, ExecutionResult, JobRequ
 from service.settings import Settings, get_settings
 from service.storage import (
     ACTIVE_STATUSES,
+    DEFAULT_CONFLICT_POLICY,
     DEFAULT_FAILURE_RETRIES,
     MAX_FAILURE_RETRIES,
     TUNING,
@@ -110,6 +111,7 @@ from service.storage import (
     AgentRow,
     CampaignRow,
     Conflict,
+    ConflictRow,
     ExecutionRow,
     FailureRow,
     InvalidReport,
@@ -246,6 +248,12 @@ class CampaignSpec(BaseModel):
         "fails once more its trial is dropped as failed (no metric, counted in the budget, "
         "told to the strategy as a dropped trial) and the campaign goes on",
     )
+    conflicts: Literal["rerun", "drop", "keep_first"] = Field(
+        default=DEFAULT_CONFLICT_POLICY,
+        description="a trial one of whose executions got a second, different result: 'rerun' "
+        "(default: cancel it and queue its θ again, fresh seeds), 'drop' it (never the best), "
+        "or 'keep_first' (the first result stands); conflicts are stored and shown either way",
+    )
     stop: dict[str, Any] | None = Field(
         default=None,
         description="stop before the budget once gp-bo's expected improvement stayed below "
@@ -284,6 +292,8 @@ class Progress:
     executions_total: int
     #: completed trials dropped by the failure rule (also counted in ``trials_dropped``)
     trials_failed: int = 0
+    #: conflicting second results stored for the campaign's executions
+    conflicts: int = 0
 
     @property
     def fraction(self) -> float:
@@ -750,7 +760,8 @@ class Engine:
         Raises UnknownJob for a job id never handed out, InvalidReport for a report that does
         not belong to its job (or names a trial id this server never issued). A report after
         the lease expired is accepted while its execution is still missing, else acknowledged
-        as ``duplicate``.
+        as ``duplicate`` (with ``conflict`` true when its metrics differ from the stored ones:
+        the store keeps it as a conflict and applies the campaign's conflict policy).
         """
         trial_id = result.trial_id
         # This server's trial ids are decimal integers, sent in canonical form; on the wire
@@ -775,12 +786,15 @@ class Engine:
                 result.agent, result.started_at, result.finished_at,
                 now=self._clock(), extend_lease_seconds=self.settings.lease_seconds,
             )
-        if status == "recorded":
-            self.wake()  # the trial may have completed: let the worker refill now
+        if status != "duplicate":
+            # recorded: the trial may have completed; conflict: it may have been re-run or
+            # dropped. Either way let the worker refill now.
+            self.wake()
         # After a failure (rare: one extra read), the agent learns whether its job goes on.
         active = None if result.failure is None else self.store.get_lease(result.job_id).active
         return ResultAck(job_id=result.job_id, trial_id=result.trial_id, index=result.index,
-                         status=status, lease_active=active)
+                         status="recorded" if status == "recorded" else "duplicate",
+                         lease_active=active, conflict=status == "conflict")
 
     def renew_lease(self, request: wire.LeaseRenew) -> wire.LeaseState:
         """An agent's heartbeat while it runs an execution of ``request.job_id``: the lease is
@@ -867,7 +881,7 @@ class Engine:
             if policy.max != spec.executions_per_trial:
                 raise SpecError("executions", f"the policy's {'max' if policy.adaptive else 'n'}"
                                 " must equal executions_per_trial (the most a trial runs)")
-        options: dict[str, Any] = {}
+        options: dict[str, Any] = {"conflicts": spec.conflicts}
         if spec.failures is not None:
             options["failures"] = {"retries": _failure_retries(spec.failures)}
         if spec.stop is not None:
@@ -1054,11 +1068,22 @@ class Engine:
 
     def list_executions(self, campaign_id: int, trial_id: int) -> list[ExecutionRow]:
         """Executions of a trial of that campaign (NotFound if either is unknown or unrelated)."""
+        self.trial_of(campaign_id, trial_id)
+        return self.store.list_executions(trial_id)
+
+    def list_conflicts(self, campaign_id: int, trial_id: int) -> list[ConflictRow]:
+        """Conflicting results of a trial of that campaign (NotFound as ``list_executions``)."""
+        self.trial_of(campaign_id, trial_id)
+        return self.store.list_conflicts(trial_id)
+
+    def trial_of(self, campaign_id: int, trial_id: int) -> TrialRow:
+        """Trial ``trial_id`` of campaign ``campaign_id`` (NotFound if either is unknown or
+        unrelated)."""
         self.store.get_campaign(campaign_id)
         trial = self.store.get_trial(trial_id)
         if trial.campaign_id != campaign_id:
             raise NotFound(f"trial {trial_id} not found in campaign {campaign_id}")
-        return self.store.list_executions(trial_id)
+        return trial
 
     def list_failures(self, campaign_id: int, trial_id: int) -> list[FailureRow]:
         """Failed attempts of a trial's executions (NotFound as ``list_executions``)."""
@@ -1109,6 +1134,7 @@ def _progress(c: CampaignRow, n: TrialCounts) -> Progress:
         trials_leased=n.leased, budget=c.budget, executions_recorded=n.executions,
         executions_total=(c.budget + (c.baseline is not None)) * c.executions_per_trial,
         trials_failed=n.failed,
+        conflicts=n.conflicts,
     )
 
 

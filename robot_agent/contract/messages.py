@@ -575,6 +575,10 @@ class ResultAck(_Message):
     ``status`` is ``recorded`` the first time, ``duplicate`` when (trial_id, index) was already
     stored (a retry, or another agent after a lease expiry); either way the agent is done with it.
     ``lease_active`` (failure reports only) tells whether to go on with the job.
+    ``conflict`` (optional, default false) is true with ``duplicate`` when the stored result
+    differs from this one: the server kept this one as a conflict, not in the trial's means.
+    It is a field, not a third status, so that a version-1 agent (whose decoder knows only the
+    two statuses) still takes the ack as final.
     """
 
     kind: Literal["result_ack"] = "result_ack"
@@ -586,6 +590,8 @@ class ResultAck(_Message):
     #: dropped the trial (or the lease ended otherwise): run no further execution of the job.
     #: None (omitted) after a report with metrics.
     lease_active: StrictBool | None = None
+    #: True with ``duplicate`` when this result differs from the stored one (kept as a conflict).
+    conflict: StrictBool = False
 
 
 class LeaseRenew(_Message):

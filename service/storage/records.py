@@ -15,7 +15,8 @@ from robot_agent.contract.messages import Capabilities
 
 CampaignStatus = Literal["pending", "running", "completed", "cancelled", "failed"]
 TrialState = Literal["queued", "leased", "completed", "cancelled"]
-RecordResult = Literal["recorded", "duplicate"]
+RecordResult = Literal["recorded", "duplicate", "conflict"]
+ConflictPolicy = Literal["rerun", "drop", "keep_first"]
 
 CAMPAIGN_STATUSES: tuple[str, ...] = ("pending", "running", "completed", "cancelled", "failed")
 ACTIVE_STATUSES: tuple[str, ...] = ("pending", "running")
@@ -30,6 +31,26 @@ DEFAULT_FAILURE_RETRIES = 1
 """How often a failed execution index is re-run before its trial is dropped as failed, unless
 the campaign's ``failures: {retries: N}`` option says otherwise."""
 MAX_FAILURE_RETRIES = 10
+
+CONFLICT_POLICIES: tuple[str, ...] = ("rerun", "drop", "keep_first")
+DEFAULT_CONFLICT_POLICY = "rerun"
+"""What a tuning campaign does with a trial one of whose executions got a second, different
+result (``campaigns.options["conflicts"]``; ``Store.record_execution``):
+
+- ``rerun`` (default): the trial is cancelled and its θ queued again as a new trial (fresh
+  seeds); the server cannot tell which of two runs of one seed is wrong, and a re-run measures
+  the θ again at the cost of one trial. A re-run that conflicts again, or a conflict after the
+  campaign finished, drops the trial instead.
+- ``drop``: the trial is dropped (kept and shown, never the best, told to the tuner as dropped).
+- ``keep_first``: the first result stands; the conflict is only stored and shown."""
+
+
+def conflict_policy(options: Mapping[str, Any] | None) -> str:
+    """A campaign's conflict policy from its options (the default when none is stored: a
+    campaign created before conflicts were kept)."""
+    policy = (options or {}).get("conflicts", DEFAULT_CONFLICT_POLICY)
+    return policy if policy in CONFLICT_POLICIES else DEFAULT_CONFLICT_POLICY
+
 
 WILDCARD = "*"
 """A context list containing ``"*"`` means every context of that system."""
@@ -112,6 +133,11 @@ class CampaignRow:
         return self.options.get("baseline")
 
     @property
+    def conflict_policy(self) -> str:
+        """``rerun``, ``drop`` or ``keep_first`` (``DEFAULT_CONFLICT_POLICY``)."""
+        return conflict_policy(self.options)
+
+    @property
     def is_validation(self) -> bool:
         return self.kind == VALIDATION
 
@@ -139,6 +165,8 @@ class TrialCounts:
     executions: int = 0
     #: completed trials dropped because an execution kept failing (counted in ``dropped`` too)
     failed: int = 0
+    #: conflicting second results stored for the campaign's executions
+    conflicts: int = 0
 
     @property
     def in_flight(self) -> int:
@@ -171,6 +199,8 @@ class TrialRow:
     #: dropped because an execution index failed more often than the campaign's failure
     #: rule allows (then ``state`` is completed, ``dropped`` True and no metric is defined)
     failed: bool = False
+    #: conflicting second results stored for this trial's executions (``ConflictRow``)
+    conflicts: int = 0
 
 
 @dataclass(frozen=True)
@@ -229,6 +259,26 @@ class FailureRow:
     started_at: datetime | None
     finished_at: datetime | None
     recorded_at: datetime
+
+
+@dataclass(frozen=True)
+class ConflictRow:
+    """A second, different result for an execution already recorded: kept as data, never
+    used in the trial's means. ``action`` is what the campaign's conflict policy did:
+    ``kept`` (the first result stands), ``dropped`` (the trial was dropped) or ``rerun`` (the
+    trial was cancelled and ``rerun_trial_id`` queued with its θ)."""
+
+    id: int
+    trial_id: int
+    index: int
+    metrics: dict[str, float | None]
+    agent: str
+    job_id: str | None
+    started_at: datetime | None
+    finished_at: datetime | None
+    recorded_at: datetime
+    action: str
+    rerun_trial_id: int | None = None
 
 
 @dataclass(frozen=True)

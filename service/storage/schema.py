@@ -15,6 +15,8 @@ loses nothing:
 5. failed executions: ``trials.failed`` (a trial dropped by the failure rule),
    ``leases.failed`` (indices that failed under a job); the table
    ``execution_failures`` itself is new, so ``create_all`` makes it on an old database.
+6. the ``execution_conflicts`` table (conflicting second results), a table of its own so that
+   no existing table changes: ``create_all`` makes it, the step only checks it is there.
 
 Two servers starting on one PostgreSQL database serialise the upgrade on an advisory lock;
 SQLite writers of one process share the file's lock, and each step's ``ALTER`` is checked
@@ -26,7 +28,7 @@ from __future__ import annotations
 from sqlalchemy import inspect, text
 from sqlalchemy.engine import Connection
 
-from service.storage.tables import Base, Database
+from service.storage.tables import Base, ConflictModel, Database
 
 #: The per-metric columns of the first release (schema 0), in that order.
 LEGACY_METRIC_COLUMNS: tuple[str, ...] = ("sse", "ape", "sol", "aol", "n_obs")
@@ -98,8 +100,13 @@ def _add_failures(conn: Connection, sqlite: bool) -> None:
         conn.exec_driver_sql("ALTER TABLE leases ADD COLUMN failed JSON")
 
 
+def _add_conflicts_table(conn: Connection, sqlite: bool) -> None:
+    # create_all made it already; checkfirst keeps the step idempotent on its own.
+    ConflictModel.__table__.create(conn, checkfirst=True)  # type: ignore[attr-defined]
+
+
 STEPS = (_add_validation_columns, _metrics_as_json, _widen_system, _add_campaign_options,
-         _add_failures)
+         _add_failures, _add_conflicts_table)
 
 
 def create_schema(db: Database) -> None:
