@@ -63,6 +63,8 @@ class AgentOptions:
     ``pull_timeout`` / ``report_timeout``: Zenoh query timeouts. ``backoff_min`` /
     ``backoff_max``: bounds of the exponential backoff between empty pulls and between report
     retries. ``stop_grace``: how long a stopping agent keeps retrying its last report.
+    ``credential``: the token the server's admin issued for ``name`` (sent in every request,
+    never logged or shown in a repr); None: send none.
     """
 
     name: str
@@ -76,6 +78,7 @@ class AgentOptions:
     backoff_min: float = 0.2
     backoff_max: float = 5.0
     stop_grace: float = 10.0
+    credential: str | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         wire.KeyExprs(self.key_prefix).agent(self.name)  # raises ProtocolError on a bad name
@@ -87,6 +90,10 @@ class AgentOptions:
             raise ValueError("need 0 < backoff_min <= backoff_max")
         if self.pull_timeout <= 0 or self.report_timeout <= 0:
             raise ValueError("timeouts must be positive")
+        if self.credential is not None and not (
+            self.credential.strip() and self.credential.isascii() and self.credential.isprintable()
+        ):
+            raise ValueError("the credential must be printable ASCII text, not empty")
 
 
 @dataclass
@@ -124,7 +131,8 @@ class Agent:
         self._stop = threading.Event()
         self._session: zenoh.Session | None = None
         self._request = wire.encode(
-            wire.JobRequest(agent=options.name, capabilities=self.capabilities)
+            wire.JobRequest(agent=options.name, capabilities=self.capabilities,
+                            credential=options.credential)
         )
 
     # -- control ----------------------------------------------------------------------------
@@ -300,6 +308,7 @@ class Agent:
                 agent=self.options.name,
                 started_at=started,
                 finished_at=finished,
+                credential=self.options.credential,
             )
             if not self._report(result):
                 return  # the job is gone (or we are stopping): do not run the rest

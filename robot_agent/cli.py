@@ -19,9 +19,12 @@ import re
 import socket
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
+
+if TYPE_CHECKING:
+    from pydantic import SecretStr
 
 _ENDPOINT_RE = re.compile(r"^[a-z][a-z0-9-]*/\S+$")
 TRIVIAL = "trivial"
@@ -54,6 +57,31 @@ def config_file(path: Path | None, option: str = "--zenoh-config") -> Path | Non
     if not path.is_file():
         raise fail(f"{option} {path} is not a readable file")
     return path
+
+
+def read_credential(path: Path | None, env: SecretStr | None) -> str | None:
+    """The agent's credential: the first line of ``--credential-file`` (surrounding blanks
+    dropped), else ``APETUNE_AGENT_TOKEN``, else None. ValueError (never quoting it) when the
+    file cannot be read or holds no printable ASCII token."""
+    if path is None:
+        token = None if env is None else env.get_secret_value().strip()
+        where = "APETUNE_AGENT_TOKEN"
+    else:
+        where = f"--credential-file {path}"
+        try:
+            data = path.read_bytes()[: 1 << 16]
+        except OSError as exc:
+            raise ValueError(f"{where} cannot be read: {exc.strerror or exc}") from None
+        try:
+            lines = data.decode("ascii").strip().splitlines()
+        except UnicodeDecodeError:
+            raise ValueError(f"{where} is not a credential (not ASCII text)") from None
+        token = lines[0].strip() if lines else ""
+    if token is None:
+        return None
+    if not token or not token.isprintable() or " " in token or len(token) > 256:
+        raise ValueError(f"{where} is not a credential (one line of printable ASCII)")
+    return token
 
 
 def setup_logging(verbose: bool) -> None:
@@ -225,6 +253,12 @@ def agent(
     zenoh_config: Annotated[
         Path | None, typer.Option(help="Zenoh JSON5 config file: user/password, TLS")
     ] = None,
+    credential_file: Annotated[
+        Path | None,
+        typer.Option(metavar="FILE", help="file holding this agent's credential (the token "
+                     "POST /api/agents/{name}/credentials returned) [default: "
+                     "APETUNE_AGENT_TOKEN, else none]"),
+    ] = None,
     mode: Annotated[str, typer.Option(help="Zenoh mode: client or peer")] = "client",
     key_prefix: Annotated[str | None, typer.Option(help="key expression prefix")] = None,
     connect_timeout: Annotated[
@@ -292,6 +326,7 @@ def agent(
             contexts = agent_contexts(robot, model, context)
             backend = make_backend(robot, contexts, ground_truth, recordings)
         backoff_max = settings.agent_backoff_max_seconds if max_backoff is None else max_backoff
+        credential = read_credential(credential_file, settings.agent_token)
         options = AgentOptions(
             name=name or default_agent_name(robot),
             connect=where,
@@ -301,6 +336,7 @@ def agent(
             connect_timeout=connect_timeout,
             backoff_min=min(settings.agent_backoff_min_seconds, backoff_max),
             backoff_max=backoff_max,
+            credential=credential,
         )
     except ValueError as exc:  # ProtocolError (bad name) and pydantic errors are ValueErrors
         raise fail((getattr(exc, "message", None) or str(exc)).splitlines()[0]) from None

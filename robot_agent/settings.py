@@ -3,12 +3,13 @@
 The same names as the server's settings where they mean the same thing, so one environment
 configures a machine that runs both: ``APETUNE_ZENOH_KEY_PREFIX``,
 ``APETUNE_AGENT_BACKOFF_MIN_SECONDS``, ``APETUNE_AGENT_BACKOFF_MAX_SECONDS``. Command-line
-options override them.
+options override them. ``APETUNE_AGENT_TOKEN`` is the agent's credential (``--credential-file``
+overrides it); it is a secret, never printed.
 """
 
 from __future__ import annotations
 
-from pydantic import Field, model_validator
+from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from robot_agent.contract.messages import DEFAULT_KEY_PREFIX
@@ -26,6 +27,8 @@ class AgentSettings(BaseSettings):
     agent_backoff_min_seconds: float = Field(default=0.5, gt=0)
     #: an agent started by hand should pick up a new campaign within seconds
     agent_backoff_max_seconds: float = Field(default=DEFAULT_BACKOFF_MAX_SECONDS, gt=0)
+    #: the credential the server's admin issued for this agent's name (PROTOCOL.md §4.7)
+    agent_token: SecretStr | None = None
 
     @model_validator(mode="after")
     def _check_backoff(self) -> AgentSettings:

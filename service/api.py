@@ -45,6 +45,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
 
 from service import report
+from service.agents_api import install_agent_routes
 from service.engine import (
     MAX_VALIDATION_EXECUTIONS,
     MIN_VALIDATION_EXECUTIONS,
@@ -197,9 +198,12 @@ class AgentOut(BaseModel):
     systems: list[str]
     contexts: dict[str, list[str]]
     has_ground_truth: bool
-    online: bool
+    max_leases: int = Field(1, description="jobs it may hold at once (its capability, capped)")
+    online: bool = Field(description="a Zenoh liveliness token of this name is declared, as "
+                         "confirmed by a server within the last 30 s (requests never set it)")
     first_seen: datetime
-    last_seen: datetime
+    last_seen: datetime = Field(description="its last request (pull or report), at most 5 s "
+                                "stale while it polls")
 
 
 class ErrorOut(BaseModel):
@@ -339,7 +343,8 @@ def _agent_out(a: AgentRow) -> AgentOut:
     return AgentOut(
         name=a.name, systems=list(caps.systems),
         contexts={k: list(v) for k, v in caps.contexts.items()},
-        has_ground_truth=a.has_ground_truth, online=a.online, first_seen=a.first_seen,
+        has_ground_truth=a.has_ground_truth, max_leases=caps.max_leases, online=a.online,
+        first_seen=a.first_seen,
         last_seen=a.last_seen,
     )
 
@@ -720,5 +725,6 @@ def create_app(
             return body
         return JSONResponse(body.model_dump(), status_code=status.HTTP_503_SERVICE_UNAVAILABLE)
 
+    install_agent_routes(app, eng, mutating=mutating, reading=reading, errors=_errors)
     install_pages(app, eng)
     return app

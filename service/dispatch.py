@@ -7,8 +7,15 @@
   (``Engine.report_execution``, idempotent on (trial, index));
 * only queries on exactly these keys are served; a wildcard query that matches them (such as
   ``apetune/**``) gets an ``invalid`` error reply;
-* a liveliness subscriber (with history) on ``<prefix>/v1/agents/*``: PUT → ``agent_seen``,
-  DELETE → ``agent_lost``.
+* a liveliness subscriber (with history) on ``<prefix>/v1/agents/*``: PUT → the agent is
+  online (``Engine.agents_present``), DELETE → ``agent_lost`` (offline, leases released) once a
+  liveliness query confirms that no token of that name is left; every
+  ``PRESENCE_REFRESH_SECONDS`` the names with a token are confirmed again, so that ``online``
+  goes stale when this server dies.
+
+Before the engine sees a request, its ``credential`` is checked (``Engine.identity``,
+``service.identity``): a refused one gets an ``unauthorized`` error reply and nothing is leased
+or stored.
 
 Threading contract: Zenoh invokes the callbacks on its own threads, which must not block, so
 each callback only hands the query to a worker pool; a worker decodes, calls the engine (which
@@ -96,7 +103,9 @@ class Dispatcher:
         from sqlalchemy.exc import DBAPIError
 
         from service import engine as engine_module
+        from service.identity import Unauthorized
 
+        self._unauthorized = Unauthorized
         self._db_errors: tuple[type[BaseException], ...] = (DBAPIError,)
         self._engine = engine
         self._settings = settings
@@ -116,7 +125,12 @@ class Dispatcher:
         self._declared: list[Any] = []
         self._pool: ThreadPoolExecutor | None = None
         self._events: ThreadPoolExecutor | None = None
-        self._known: dict[str, Any] = {}  # agent name -> last AgentInfo from its pulls
+        # Liveliness, touched on the events thread only: names with a token, and those of them
+        # whose stored row says so (a token may come before the agent's first pull).
+        self._live: set[str] = set()
+        self._marked: set[str] = set()
+        self._presence_stop = threading.Event()
+        self._presence_thread: threading.Thread | None = None
         self._lock = threading.Lock()
         self._closing = False
 
@@ -152,6 +166,10 @@ class Dispatcher:
                 self.keys.agents_all, self._on_liveliness, history=True
             ),
         ]
+        self._presence_stop.clear()
+        self._presence_thread = threading.Thread(
+            target=self._refresh_presence, name="apetune-presence", daemon=True)
+        self._presence_thread.start()
         log.info(
             "zenoh %s session %s listening on %s, connecting to %s",
             self._settings.zenoh_mode,
@@ -170,6 +188,10 @@ class Dispatcher:
                 return
             self._closing = True
             session, self._session = self._session, None
+        self._presence_stop.set()
+        if self._presence_thread is not None:
+            self._presence_thread.join()
+            self._presence_thread = None
         for entity in self._declared:
             with contextlib.suppress(zenoh.ZError):  # already gone with a closing session
                 entity.undeclare()
@@ -283,9 +305,11 @@ class Dispatcher:
             request = wire.decode_job_request(data)
         except wire.ProtocolError as exc:
             return self._fail(exc.code, exc.message)
-        self._known[request.agent] = request.capabilities
         try:
+            self._engine.identity.check(request.agent, request.credential)
             job = self._engine.pull_job(request)
+        except self._unauthorized as exc:
+            return self._fail("unauthorized", str(exc))
         except ValueError as exc:
             return self._fail("invalid", str(exc))
         except self._db_errors as exc:
@@ -294,6 +318,10 @@ class Dispatcher:
         except Exception as exc:
             log.exception("pull_job failed for %s", request.agent)
             return self._fail("internal", f"pull_job failed: {type(exc).__name__}: {exc}")
+        events = self._events
+        if events is not None:  # its first pull may come after its token: mark it online
+            with contextlib.suppress(RuntimeError):
+                events.submit(self._mark_present, request.agent)
         if job is None:
             reply = wire.JobReply(job=None, retry_after=self._retry_after)
         else:
@@ -308,7 +336,10 @@ class Dispatcher:
         except wire.ProtocolError as exc:
             return self._fail(exc.code, exc.message)
         try:
+            self._engine.identity.check(result.agent, result.credential)
             ack = self._engine.report_execution(result)
+        except self._unauthorized as exc:
+            return self._fail("unauthorized", str(exc))
         except self._types.UnknownJob as exc:
             return self._fail("unknown_job", str(exc) or f"unknown job {result.job_id}")
         except ValueError as exc:  # InvalidReport: another trial's or agent's job, bad index
@@ -324,24 +355,62 @@ class Dispatcher:
         return True, wire.encode(ack)
 
     def _agent_event(self, name: str, alive: bool) -> None:
+        """On the events thread: a token of ``name`` appeared (PUT) or went (DELETE)."""
         try:
             if alive:
-                info = self._known.get(name) or self._stored_agent(name)
-                if info is None:
-                    # A token says nothing about capabilities; registering the agent with none
-                    # would hide it from ground-truth checks. Its first pull registers it.
-                    log.info("agent %s joined (capabilities come with its first pull)", name)
-                    return
-                self._engine.agent_seen(name, info)
-            else:
-                self._engine.agent_lost(name)
-            log.info("agent %s %s", name, "joined" if alive else "left")
+                self._live.add(name)
+                self._marked.discard(name)
+                self._mark_present(name)
+                log.info("agent %s joined", name)
+                return
+            if self._token_left(name):
+                # Zenoh sends DELETE when the last token of a key goes; a second session under
+                # the same name withdrawing its own must not release the first one's lease.
+                log.warning("agent %s: a token went but another of that name remains", name)
+                return
+            self._live.discard(name)
+            self._marked.discard(name)
+            released = self._engine.agent_lost(name)
+            log.info("agent %s left; %d lease(s) released", name, released)
         except Exception:
             log.exception("liveliness event for %s failed", name)
 
-    def _stored_agent(self, name: str) -> wire.Capabilities | None:
-        """The capabilities the database remembers for ``name`` (after a restart), or None."""
-        for row in self._engine.list_agents():
-            if row.name == name:
-                return row.capabilities
-        return None
+    def _token_left(self, name: str) -> bool:
+        """Whether a liveliness token of ``name`` is still declared somewhere."""
+        session = self._session
+        if session is None:
+            return False
+        try:
+            replies = session.liveliness().get(self.keys.agent(name), timeout=2.0)
+            return any(r.ok is not None for r in replies)
+        except zenoh.ZError:
+            return False
+
+    def _mark_present(self, name: str) -> None:
+        """On the events thread: store ``name`` online if it has a token and is not marked."""
+        if name not in self._live or name in self._marked:
+            return
+        try:
+            if self._engine.agents_present([name]):
+                self._marked.add(name)
+        except Exception:
+            log.exception("could not mark agent %s online", name)
+
+    def _refresh_presence(self) -> None:
+        """Every PRESENCE_REFRESH_SECONDS, confirm the names with a token (on the events
+        thread, in order with their PUT and DELETE)."""
+        period = self._types.PRESENCE_REFRESH_SECONDS
+        while not self._presence_stop.wait(period):
+            events = self._events
+            if events is None:
+                return
+            with contextlib.suppress(RuntimeError):
+                events.submit(self._confirm_presence)
+
+    def _confirm_presence(self) -> None:
+        try:
+            if self._live:
+                self._engine.agents_present(sorted(self._live))
+                self._marked |= self._live
+        except Exception:
+            log.exception("could not confirm the agents' liveliness")

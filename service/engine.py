@@ -95,6 +95,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validat
 from perception.metrics import ExecutionMetrics
 from robot_agent.contract import messages as wire
 from robot_agent.contract.messages import Capabilities, ExecutionResult, JobRequest, ResultAck
+from service.identity import AgentIdentity
 from service.settings import Settings, get_settings
 from service.storage import (
     ACTIVE_STATUSES,
@@ -134,6 +135,7 @@ __all__ = [
     "Progress",
     "SpecError",
     "UnknownJob",
+    "UnknownSystem",
     "ValidationView",
     "job_seed",
 ]
@@ -147,6 +149,10 @@ MAX_VALIDATION_EXECUTIONS = 1000
 MAX_SEED = 2**32 - 1
 AGENT_REFRESH_SECONDS = 5.0
 """How stale an agent's stored ``last_seen`` may get while it keeps pulling."""
+PRESENCE_REFRESH_SECONDS = 10.0
+"""How often a server confirms the liveliness tokens it sees (``Engine.agents_present``)."""
+PRESENCE_STALE_SECONDS = 3 * PRESENCE_REFRESH_SECONDS
+"""An ``online`` not confirmed for this long is a dead server's: shown offline."""
 MAX_NAME = 200
 STEP_COALESCE_SECONDS = 0.05
 """How long a woken worker gathers further wake-ups before it steps (s)."""
@@ -168,6 +174,10 @@ def _check_text(value: str, what: str) -> str:
 
 
 # -- campaign specs and views ---------------------------------------------------------------
+
+
+class UnknownSystem(ValueError):
+    """An agent advertises a system this server does not know (refused at its pull)."""
 
 
 class SpecError(ValueError):
@@ -356,6 +366,8 @@ class Engine:
         self.store = store
         self.settings = settings or get_settings()
         self._clock = clock
+        #: the agents' credential check (``service.identity``), for the transports and REST
+        self.identity = AgentIdentity(store.credentials, self.settings)
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -649,10 +661,12 @@ class Engine:
                     canon.append(ctx)
             contexts[raw] = list(dict.fromkeys(canon))
         return Capabilities(systems=systems, contexts=contexts,
-                            has_ground_truth=capabilities.has_ground_truth)
+                            has_ground_truth=capabilities.has_ground_truth,
+                            max_leases=min(capabilities.max_leases,
+                                           self.settings.agent_max_leases))
 
     def agent_seen(self, name: str, capabilities: Capabilities) -> AgentRow:
-        """Register or refresh an agent (online, last seen now)."""
+        """Its liveliness token appeared: register or refresh it, online now."""
         caps = self.capabilities(name, capabilities)
         now = self._clock()
         row = self.store.upsert_agent(name, caps, now=now)
@@ -672,9 +686,14 @@ class Engine:
             and (now - known[1]).total_seconds() < AGENT_REFRESH_SECONDS
         ):
             return
-        self.store.upsert_agent(name, caps, now=now)
+        self.store.upsert_agent(name, caps, now=now, online=None)  # a request, not liveliness
         with self._seen_lock:
             self._seen[name] = (caps, now)
+
+    def agents_present(self, names: list[str]) -> int:
+        """A server's Zenoh layer confirms the liveliness tokens it sees (every
+        PRESENCE_REFRESH_SECONDS): those stored agents are online now."""
+        return self.store.set_agents_present(names, now=self._clock())
 
     def agent_lost(self, name: str) -> int:
         """The agent is gone: mark it offline and re-queue its jobs. Returns leases released.
@@ -684,9 +703,9 @@ class Engine:
         """
         now = self._clock()
         with self._seen_lock:
-            self._seen.pop(name, None)  # its next pull must mark it online again
+            self._seen.pop(name, None)  # its next pull writes its record again
         released = self.store.release_agent(name, now=now)
-        self.store.set_agent_offline(name, now=now)
+        self.store.set_agent_absent(name)
         if released:
             log.info("agent %s lost; %d job(s) re-queued", name, released)
         return released
@@ -694,11 +713,18 @@ class Engine:
     def pull_job(self, request: JobRequest) -> wire.Job | None:
         """Lease the next job the requesting agent can run, or None.
 
-        Also registers the agent, or refreshes its record (online, capabilities; ``last_seen``
-        at most AGENT_REFRESH_SECONDS stale). Only store transactions: safe to call from a
-        Zenoh callback.
+        Also registers the agent, or refreshes its record (capabilities; ``last_seen`` at most
+        AGENT_REFRESH_SECONDS stale; never ``online``, which only liveliness sets). Raises
+        UnknownSystem, before storing anything, when it advertises a system this server does
+        not know. Only store transactions: safe to call from a Zenoh callback.
         """
         caps = self.capabilities(request.agent, request.capabilities)
+        unknown = [s for s in caps.systems if s not in SYSTEMS]
+        if unknown:
+            # Refused before anything is stored: the agents table lists only systems that exist.
+            raise UnknownSystem(
+                f"unknown system {', '.join(repr(s) for s in unknown)[:200]}; this server "
+                f"tunes {', '.join(SYSTEMS.names())} (declare others with --systems FILE)")
         now = self._clock()
         self._touch_agent(request.agent, caps, now)
         lease = self.store.take_lease(
@@ -1017,7 +1043,19 @@ class Engine:
         return self.store.list_executions(trial_id)
 
     def list_agents(self) -> list[AgentRow]:
-        return self.store.list_agents()
+        """Agents by name; ``online`` only while a server confirms its liveliness token (one
+        not confirmed for PRESENCE_STALE_SECONDS was a server's that died)."""
+        now = self._clock()
+        return [
+            a if not a.online or (a.presence_at is not None and (
+                now - a.presence_at).total_seconds() <= PRESENCE_STALE_SECONDS)
+            else replace(a, online=False)
+            for a in self.store.list_agents()
+        ]
+
+    def lease_endings(self, campaign_id: int) -> dict[int, dict[str, int]]:
+        """Per trial, its leases that ended undone (expired, released, superseded)."""
+        return self.store.lease_endings(campaign_id)
 
     def health(self) -> dict[str, str]:
         """``{"database": "ok" | "error: ...", "worker": "running" | "stopped"}``."""

@@ -78,6 +78,15 @@ class Settings(BaseSettings):
     lease_seconds: float = Field(
         default=30.0, gt=0, description="a job not reported within this is handed out again"
     )
+    require_agent_credentials: bool = Field(
+        default=False,
+        description="refuse Zenoh requests without a valid per-agent credential (issued with "
+        "POST /api/agents/{name}/credentials); off: only names that have one need it",
+    )
+    agent_max_leases: int = Field(
+        default=8, ge=1, le=64,
+        description="most leases one agent holds at once, whatever its max_leases capability",
+    )
     agent_backoff_min_seconds: float = Field(default=0.5, gt=0)
     agent_backoff_max_seconds: float = Field(default=30.0, gt=0)
 

@@ -50,6 +50,7 @@ from pydantic import (
     StrictBool,
     StrictFloat,
     StrictInt,
+    StrictStr,
     StringConstraints,
     ValidationError,
     field_validator,
@@ -174,6 +175,7 @@ ErrorCode = Literal[
     "unknown_job",  # job_id unknown to the server (never leased, or its campaign was deleted)
     "unavailable",  # the server cannot serve right now (shutting down, database down)
     "internal",  # a server bug; the message says what
+    "unauthorized",  # a missing (when required), unknown, revoked or another agent's credential
 ]
 
 #: Whether an agent should retry the same request after this error (same payload).
@@ -184,6 +186,7 @@ RETRYABLE: dict[str, bool] = {
     "unknown_job": False,
     "unavailable": True,
     "internal": True,
+    "unauthorized": False,
 }
 
 AgentName = Annotated[str, StringConstraints(pattern=AGENT_NAME_PATTERN)]
@@ -193,6 +196,11 @@ Identifier = Annotated[str, StringConstraints(pattern=r"^[!-~]{1,128}$")]
 Name = Annotated[str, StringConstraints(pattern=r"^[!-~]{1,64}$")]
 #: A JSON integer, never a float, string or bool.
 Int = StrictInt
+#: An agent credential as sent: any JSON string (the server refuses one it did not issue as
+#: ``unauthorized``, whatever it holds); kept out of reprs so that no log line shows it.
+Credential = Annotated[StrictStr | None, Field(default=None, repr=False)]
+#: Most leases one agent may ask to hold at once (``Capabilities.max_leases``).
+MAX_LEASES = 64
 #: A JSON number (an integer is a number too), never a string or bool.
 Number = StrictFloat
 
@@ -228,6 +236,8 @@ class Capabilities(BaseModel):
     Every system needs at least one entry.
     ``has_ground_truth``: whether the robot measures ground truth (motion capture), i.e. whether
     the ``sse`` it reports is meaningful.
+    ``max_leases``: how many jobs the agent runs at once (1: one at a time, the default; the
+    server may cap it lower); a pull while it holds that many ends the oldest.
     """
 
     model_config = ConfigDict(extra="ignore", frozen=True)
@@ -235,6 +245,7 @@ class Capabilities(BaseModel):
     systems: list[Name] = Field(min_length=1, max_length=32)
     contexts: dict[Name, Annotated[list[Name], Field(max_length=64)]] = Field(max_length=32)
     has_ground_truth: StrictBool = False
+    max_leases: Int = Field(default=1, ge=1, le=MAX_LEASES)
 
     @model_validator(mode="after")
     def _contexts_cover_systems(self) -> Capabilities:
@@ -263,6 +274,8 @@ class JobRequest(_Message):
     kind: Literal["job_request"] = "job_request"
     agent: AgentName
     capabilities: Capabilities
+    #: the agent's credential (``docs/PROTOCOL.md`` §4.7); optional unless the server requires it
+    credential: Credential
 
 
 class Job(BaseModel):
@@ -455,6 +468,8 @@ class ExecutionResult(_Message):
     agent: AgentName
     started_at: AwareDatetime
     finished_at: AwareDatetime
+    #: as in :class:`JobRequest`
+    credential: Credential
 
     _iso = field_validator("started_at", "finished_at", mode="before")(_iso_string)
 

@@ -56,7 +56,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Iterable, Mapping, Sequence
 from datetime import datetime
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from robot_agent.contract.messages import Capabilities
 from service.storage.records import (
@@ -70,6 +70,9 @@ from service.storage.records import (
     TrialRow,
 )
 
+if TYPE_CHECKING:
+    from service.storage.credentials import CredentialStore
+
 # -- the contract ---------------------------------------------------------------------------
 
 
@@ -78,6 +81,9 @@ class Store(ABC):
 
     Lookups by id raise :class:`NotFound` for unknown ids. Timestamps are aware UTC datetimes.
     """
+
+    #: the agents' credentials (``service.storage.credentials``; the SQL stores share one)
+    credentials: CredentialStore
 
     # campaigns -----------------------------------------------------------------------------
 
@@ -222,9 +228,21 @@ class Store(ABC):
 
     @abstractmethod
     def upsert_agent(
-        self, name: str, capabilities: Capabilities, *, now: datetime | None = None
+        self, name: str, capabilities: Capabilities, *, now: datetime | None = None,
+        online: bool | None = True,
     ) -> AgentRow:
-        """Create or update an agent: capabilities, ``online=True``, ``last_seen=now``."""
+        """Create or update an agent: capabilities, ``last_seen=now`` and, unless ``online`` is
+        None (a request, which proves no liveliness), ``online`` with ``presence_at=now``.
+        A new row without ``online`` is offline."""
+
+    @abstractmethod
+    def set_agents_present(self, names: Iterable[str], *, now: datetime | None = None) -> int:
+        """Liveliness confirmed: these (stored) agents are online, ``presence_at=now``;
+        ``last_seen`` unchanged. Returns rows updated."""
+
+    @abstractmethod
+    def set_agent_absent(self, name: str) -> bool:
+        """Its liveliness token went: offline, ``presence_at`` None, ``last_seen`` unchanged."""
 
     @abstractmethod
     def set_agent_offline(self, name: str, *, now: datetime | None = None) -> bool:
@@ -293,6 +311,12 @@ class Store(ABC):
     @abstractmethod
     def release_agent(self, name: str, *, now: datetime | None = None) -> int:
         """End the agent's active leases as ``expire_leases`` would (the agent is gone)."""
+
+    @abstractmethod
+    def lease_endings(self, campaign_id: int) -> dict[int, dict[str, int]]:
+        """Per trial id of the campaign, how many of its leases ended other than by being
+        done: ``{"expired": n, "released": n, "superseded": n}`` (only trials with any);
+        NotFound for an unknown campaign."""
 
     # housekeeping --------------------------------------------------------------------------
 

@@ -191,11 +191,16 @@ class ExecutionRow:
 
 @dataclass(frozen=True)
 class AgentRow:
+    """A robot agent as stored. ``online``: its liveliness token was declared when a server
+    last looked, ``presence_at`` when that was (None: never); ``last_seen``: its last request.
+    ``Engine.list_agents`` turns a stale ``online`` (a server that died) into False."""
+
     name: str
     capabilities: Capabilities
     online: bool
     first_seen: datetime
     last_seen: datetime
+    presence_at: datetime | None = None
 
     @property
     def has_ground_truth(self) -> bool:

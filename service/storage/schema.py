@@ -11,7 +11,9 @@ loses nothing:
 3. PostgreSQL: ``campaigns.system`` widened to 32 characters (declared systems' names);
 4. ``campaigns.options`` (baseline, warm start, executions policy; NULL reads as none),
    ``campaigns.stop_reason``, ``trials.executions_target`` and ``trials.racing`` (adaptive
-   executions), ``trials.proposal_ei`` (the stop rule's evidence).
+   executions), ``trials.proposal_ei`` (the stop rule's evidence);
+5. ``agents.presence_at`` (liveliness confirmations, ``service.identity``); the
+   ``agent_credentials`` table is new, so ``create_all`` makes it.
 
 Two servers starting on one PostgreSQL database serialise the upgrade on an advisory lock;
 SQLite writers of one process share the file's lock, and each step's ``ALTER`` is checked
@@ -87,7 +89,15 @@ def _add_campaign_options(conn: Connection, sqlite: bool) -> None:
                              + ("0" if sqlite else "false"))
 
 
-STEPS = (_add_validation_columns, _metrics_as_json, _widen_system, _add_campaign_options)
+def _add_agent_presence(conn: Connection, sqlite: bool) -> None:
+    # Old rows have no liveliness evidence: NULL reads as offline until a token is seen.
+    if "presence_at" not in _columns(conn, "agents"):
+        conn.exec_driver_sql("ALTER TABLE agents ADD COLUMN presence_at "
+                             + ("DATETIME" if sqlite else "TIMESTAMP WITH TIME ZONE"))
+
+
+STEPS = (_add_validation_columns, _metrics_as_json, _widen_system, _add_campaign_options,
+         _add_agent_presence)
 
 
 def create_schema(db: Database) -> None:

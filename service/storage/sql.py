@@ -20,6 +20,7 @@ from sqlalchemy.orm import Session
 from perception.metrics import METRIC_NAMES, METRICS, ExecutionMetrics, aggregate
 from robot_agent.contract.messages import Capabilities
 from service.storage.base import Store
+from service.storage.credentials import CredentialStore
 from service.storage.records import (
     ACTIVE_STATUSES,
     CAMPAIGN_STATUSES,
@@ -218,10 +219,10 @@ def _agent_row(m: AgentModel) -> AgentRow:
     data = dict(m.capabilities or {})
     caps = Capabilities.model_construct(
         systems=list(data.get("systems", [])), contexts=dict(data.get("contexts", {})),
-        has_ground_truth=bool(m.has_ground_truth),
+        has_ground_truth=bool(m.has_ground_truth), max_leases=int(data.get("max_leases", 1)),
     )
     return AgentRow(name=m.name, capabilities=caps, online=bool(m.online),
-                    first_seen=m.first_seen, last_seen=m.last_seen)
+                    first_seen=m.first_seen, last_seen=m.last_seen, presence_at=m.presence_at)
 
 
 def _trial_metrics(stored: Mapping[str, Any] | None) -> dict[str, float | None]:
@@ -280,6 +281,11 @@ def trial_means(
     return means, bool(agg.dropped[0])
 
 
+#: How a lease can end without its work being done (``leases.end_reason``), as counted by
+#: ``lease_endings``: its agent went quiet, its token went, or it pulled again.
+LEASE_LOSSES = ("expired", "released", "superseded")
+
+
 class SqlStore(Store):
     """:class:`Store` on SQLAlchemy: ``sqlite:///file.db`` or ``postgresql+psycopg://...``.
 
@@ -292,6 +298,8 @@ class SqlStore(Store):
     def __init__(self, url: str, *, busy_timeout_ms: int = 30_000, echo: bool = False) -> None:
         self.db = Database(url, busy_timeout_ms=busy_timeout_ms, echo=echo)
         create_schema(self.db)
+        #: the agent credentials (their own table and module)
+        self.credentials = CredentialStore(self.db)
         self._pg = self.db.dialect == "postgresql"
 
     def __repr__(self) -> str:
@@ -752,7 +760,8 @@ class SqlStore(Store):
     # -- agents -----------------------------------------------------------------------------
 
     def upsert_agent(
-        self, name: str, capabilities: Capabilities, *, now: datetime | None = None
+        self, name: str, capabilities: Capabilities, *, now: datetime | None = None,
+        online: bool | None = True,
     ) -> AgentRow:
         now = self._now(now)
 
@@ -760,13 +769,16 @@ class SqlStore(Store):
             with self.db.write() as s:
                 m = s.get(AgentModel, name, with_for_update=True)
                 if m is None:
-                    m = AgentModel(name=name, first_seen=now)
+                    m = AgentModel(name=name, first_seen=now, online=False)
                     s.add(m)
                 m.capabilities = {"systems": list(capabilities.systems),
                                   "contexts": {k: list(v) for k, v in
-                                               capabilities.contexts.items()}}
+                                               capabilities.contexts.items()},
+                                  "max_leases": int(capabilities.max_leases)}
                 m.has_ground_truth = bool(capabilities.has_ground_truth)
-                m.online = True
+                if online is not None:  # None: a request, which says nothing of liveliness
+                    m.online = online
+                    m.presence_at = now if online else None
                 m.last_seen = now
                 s.flush()
                 return _agent_row(m)
@@ -794,6 +806,29 @@ class SqlStore(Store):
         with self.db.read() as s:
             return [_agent_row(m) for m in s.scalars(select(AgentModel).order_by(AgentModel.name))]
 
+    def set_agents_present(self, names: Iterable[str], *, now: datetime | None = None) -> int:
+        now = self._now(now)
+        names = sorted(set(names))
+        if not names:
+            return 0
+
+        def tx() -> int:
+            with self.db.write() as s:
+                res = s.execute(update(AgentModel).where(AgentModel.name.in_(names))
+                                .values(online=True, presence_at=now))
+                return int(res.rowcount or 0)
+
+        return self._retry(tx)
+
+    def set_agent_absent(self, name: str) -> bool:
+        def tx() -> bool:
+            with self.db.write() as s:
+                res = s.execute(update(AgentModel).where(AgentModel.name == name)
+                                .values(online=False, presence_at=None))
+                return bool(res.rowcount)
+
+        return self._retry(tx)
+
     # -- leases -----------------------------------------------------------------------------
 
     def take_lease(
@@ -812,11 +847,14 @@ class SqlStore(Store):
                 # One lease per agent name: an agent pulls only when it is idle (PROTOCOL
                 # §4.1), so a lease it still holds was abandoned (a restart, a dropped job) or
                 # is a second process under its name. Its missing executions go back to the
-                # queue now instead of at its expiry.
-                for job_id, trial_id in s.execute(
+                # queue now instead of at its expiry. An agent whose capabilities say it runs
+                # ``max_leases`` jobs at once keeps its newest max_leases - 1.
+                held = s.execute(
                     select(LeaseModel.id, LeaseModel.trial_id)
                     .where(LeaseModel.active.is_(True), LeaseModel.agent == agent_name)
-                ).all():
+                    .order_by(LeaseModel.created_at.desc(), LeaseModel.id)
+                ).all()
+                for job_id, trial_id in held[max(1, capabilities.max_leases) - 1:]:
                     self._end_lease_in(s, job_id, trial_id, "superseded", now, False)
                 # Which campaigns this agent may serve is the contract's one rule
                 # (Capabilities.can_run), applied to the few running campaigns; the trial is
@@ -1028,6 +1066,22 @@ class SqlStore(Store):
                 .where(LeaseModel.active.is_(True), LeaseModel.agent == name)
             ))
         return sum(self._end_lease(jid, tid, "released", now, False) for jid, tid in held)
+
+    def lease_endings(self, campaign_id: int) -> dict[int, dict[str, int]]:
+        with self.db.read() as s:
+            if s.get(CampaignModel, campaign_id) is None:
+                raise NotFound(f"campaign {campaign_id} not found")
+            rows = s.execute(
+                select(LeaseModel.trial_id, LeaseModel.end_reason, func.count())
+                .join(TrialModel, TrialModel.id == LeaseModel.trial_id)
+                .where(TrialModel.campaign_id == campaign_id,
+                       LeaseModel.end_reason.in_(LEASE_LOSSES))
+                .group_by(LeaseModel.trial_id, LeaseModel.end_reason)
+            ).all()
+        out: dict[int, dict[str, int]] = {}
+        for trial_id, reason, n in rows:
+            out.setdefault(int(trial_id), dict.fromkeys(LEASE_LOSSES, 0))[reason] = int(n)
+        return out
 
     # -- housekeeping -----------------------------------------------------------------------
 

@@ -10,7 +10,10 @@ Tables
                 params, state (queued -> leased -> completed, or cancelled), trial means.
 ``executions``  one row per reported execution; UNIQUE(trial_id, exec_index) is what makes a
                 repeated or late report idempotent.
-``agents``      robot agents seen by the server, with their capabilities.
+``agents``      robot agents seen by the server, with their capabilities; ``online`` and
+                ``presence_at`` come from their Zenoh liveliness tokens only.
+``agent_credentials``  credentials issued per agent name (``service.identity``): the SHA-256
+                of each secret, never the secret; revoked ones keep their row.
 ``leases``      one row per job handed to an agent: which execution indices it covers, until when.
 
 Connections
@@ -215,9 +218,28 @@ class AgentModel(Base):
     #: ``{"systems": [...], "contexts": {system: [...]}}``
     capabilities: Mapped[dict[str, Any]] = mapped_column(JSON)
     has_ground_truth: Mapped[bool] = mapped_column(Boolean, default=False)
+    #: a liveliness token of this name was declared when a server last looked (written by
+    #: liveliness events only, never by requests)
     online: Mapped[bool] = mapped_column(Boolean, default=True)
     first_seen: Mapped[datetime] = mapped_column(UTCDateTime)
+    #: the last request (pull or report) heard from it, at most a refresh period stale
     last_seen: Mapped[datetime] = mapped_column(UTCDateTime)
+    #: when a server last confirmed its token (every ``PRESENCE_REFRESH_SECONDS``); an
+    #: ``online`` older than a few periods belongs to a server that died (None: never)
+    presence_at: Mapped[datetime | None] = mapped_column(UTCDateTime, default=None)
+
+
+class AgentCredentialModel(Base):
+    __tablename__ = "agent_credentials"
+
+    #: the credential's public id (shown, revoked by it); also the token's first part
+    id: Mapped[str] = mapped_column(String(32), primary_key=True)
+    #: the agent name it authenticates (need not be a registered agent yet)
+    agent: Mapped[str] = mapped_column(String(200), index=True)
+    #: SHA-256 (hex) of the whole token: a random 256-bit secret needs no slow hash
+    secret_sha256: Mapped[str] = mapped_column(String(64), unique=True)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime)
+    revoked_at: Mapped[datetime | None] = mapped_column(UTCDateTime, default=None)
 
 
 class LeaseModel(Base):

@@ -327,8 +327,10 @@ def test_polling_agents_are_refreshed_without_a_write_per_poll(
     assert engine.list_agents()[0].capabilities.contexts == {"sim": ["DN"]}
     engine.agent_lost(sim_agent.name)
     assert not engine.list_agents()[0].online
-    engine.pull_job(narrower.request)  # back: online again at its first pull
-    assert engine.list_agents()[0].online
+    clock.advance(1)
+    engine.pull_job(narrower.request)  # a request is written at once, but proves no token
+    agent = engine.list_agents()[0]
+    assert agent.last_seen == clock() and not agent.online
 
 
 class GatedStrategy(RandomStrategy):
