@@ -93,3 +93,23 @@ def test_a_new_metric_needs_no_schema_change(db_url: str) -> None:
     finally:
         METRICS.pop("nis_ratio")
         store.close()
+
+
+def test_an_old_database_gets_the_identity_tables(db_url: str) -> None:
+    """Step 5: ``agents.presence_at`` is added (old agents read as offline: no liveliness
+    evidence) and the credentials table is created; credentials then work as on a new one."""
+    write_v0_database(db_url)
+    store = SqlStore(db_url)
+    try:
+        assert "presence_at" in _columns(db_url, "agents")
+        assert {"id", "agent", "secret_sha256", "revoked_at"} <= _columns(
+            db_url, "agent_credentials")
+        (agent,) = store.list_agents()
+        assert agent.presence_at is None and agent.capabilities.max_leases == 1
+        row, token = store.credentials.issue(agent.name, now=NOW)
+        assert store.credentials.find(token) == row and store.credentials.has_active(agent.name)
+        assert store.set_agents_present([agent.name], now=NOW) == 1
+        assert store.list_agents()[0].presence_at == NOW
+    finally:
+        store.close()
+    SqlStore(db_url).close()  # idempotent
