@@ -202,8 +202,8 @@ class AgentOut(BaseModel):
     online: bool = Field(description="a Zenoh liveliness token of this name is declared, as "
                          "confirmed by a server within the last 30 s (requests never set it)")
     first_seen: datetime
-    last_seen: datetime = Field(description="its last request (pull or report), at most 5 s "
-                                "stale while it polls")
+    last_seen: datetime = Field(description="its last job pull (at most 5 s stale while it "
+                                "polls); liveliness does not change it")
 
 
 class ErrorOut(BaseModel):

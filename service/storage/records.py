@@ -192,7 +192,7 @@ class ExecutionRow:
 @dataclass(frozen=True)
 class AgentRow:
     """A robot agent as stored. ``online``: its liveliness token was declared when a server
-    last looked, ``presence_at`` when that was (None: never); ``last_seen``: its last request.
+    last looked, ``presence_at`` when that was (None: never); ``last_seen``: its last pull.
     ``Engine.list_agents`` turns a stale ``online`` (a server that died) into False."""
 
     name: str

@@ -222,7 +222,7 @@ class AgentModel(Base):
     #: liveliness events only, never by requests)
     online: Mapped[bool] = mapped_column(Boolean, default=True)
     first_seen: Mapped[datetime] = mapped_column(UTCDateTime)
-    #: the last request (pull or report) heard from it, at most a refresh period stale
+    #: its last job pull, at most a refresh period stale (liveliness does not change it)
     last_seen: Mapped[datetime] = mapped_column(UTCDateTime)
     #: when a server last confirmed its token (every ``PRESENCE_REFRESH_SECONDS``); an
     #: ``online`` older than a few periods belongs to a server that died (None: never)
