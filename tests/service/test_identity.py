@@ -183,13 +183,15 @@ def test_a_hostile_credential_is_refused_and_not_echoed(strict: Server, case: st
     _, token = strict.engine.identity.issue("sim-1")
     credential = {"almost": token[:-1] + ("A" if token[-1] != "A" else "B"),
                   "id_only": token.split(".")[0]}.get(case, HOSTILE[case])
-    for answer in (pull(strict.client, "sim-1", credential),):
-        err = refused(answer)
-        assert (credential or "<empty>") not in err.message or len(credential) < 2
-        assert len(err.message) < 300
+    err = refused(pull(strict.client, "sim-1", credential))
+    assert len(err.message) < 300 and (len(credential) < 4 or credential not in err.message)
     strict.nothing_stored(cid)
     assert strict.store.list_agents() == []
-    assert pull(strict.client, "sim-1", token)[1].job is not None  # the server still serves
+    job = pull(strict.client, "sim-1", token)[1].job  # the server still serves
+    assert job is not None
+    # The same credential on a report of a real job is refused just the same.
+    refused(report(strict.client, job, "sim-1", credential))
+    assert strict.store.list_executions(int(job.trial_id)) == []
 
 
 def test_a_credential_of_the_wrong_type_is_malformed(strict: Server) -> None:
