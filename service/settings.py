@@ -139,6 +139,14 @@ class Settings(BaseSettings):
             )
         return self
 
+    @model_validator(mode="after")
+    def _credentials_need_an_admin(self) -> Settings:
+        # Credentials are issued with the admin token; without one no agent could ever pull.
+        if self.require_agent_credentials and self.api_token is None:
+            raise ValueError("APETUNE_REQUIRE_AGENT_CREDENTIALS needs APETUNE_API_TOKEN: agent "
+                             "credentials are issued with the admin token")
+        return self
+
     @property
     def is_sqlite(self) -> bool:
         return self.database_url.startswith("sqlite")

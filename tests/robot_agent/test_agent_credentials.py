@@ -28,7 +28,7 @@ def strict(tmp_path: Path) -> Iterator[tuple[int, Engine, SqlStore]]:
     port = free_port()
     settings = Settings(database_url=f"sqlite:///{tmp_path / 'strict.db'}",
                         zenoh_listen=[f"tcp/127.0.0.1:{port}"], agent_backoff_min_seconds=0.05,
-                        require_agent_credentials=True)
+                        require_agent_credentials=True, api_token="admin")
     store = SqlStore(settings.database_url)
     engine = Engine(store, settings)
     with Dispatcher(engine, settings):
@@ -107,6 +107,11 @@ def test_a_revoked_agent_stops(strict: tuple[int, Engine, SqlStore]) -> None:
         run.agent.stop()
     assert "unauthorized" in str(run.error) and token not in str(run.error)
     assert run.agent.stats.errors == {"unauthorized": 1}
+
+
+def test_requiring_credentials_needs_an_admin_token() -> None:
+    with pytest.raises(ValueError, match="APETUNE_API_TOKEN"):
+        Settings(require_agent_credentials=True)
 
 
 def test_options_hide_the_credential() -> None:

@@ -131,7 +131,7 @@ def server(engine: Engine, settings: Settings) -> Iterator[Server]:
 @pytest.fixture
 def strict(engine: Engine, settings: Settings) -> Iterator[Server]:
     """A server that requires credentials."""
-    with Server(engine, settings, require_agent_credentials=True) as s:
+    with Server(engine, settings, require_agent_credentials=True, api_token=ADMIN) as s:
         yield s
 
 
