@@ -9,7 +9,9 @@
 * ``DELETE /api/agents/{name}/credentials/{id}`` (admin token): revoke (idempotent); 404 for
   an id that is not this agent's. A revoked token is refused at once by this server.
 * ``GET /api/campaigns/{id}/lease-endings``: per trial, leases that ended without their work
-  done (``expired``, ``released`` when a token went, ``superseded`` by a new pull), and totals.
+  done (``expired``, ``released`` when a token went, ``superseded`` by a new pull), and totals;
+* ``GET /agents``: the agents page (online from liveliness, last pull apart, credentials
+  counted, never shown), server-rendered from the same records as ``/api/agents``.
 """
 
 from __future__ import annotations
@@ -19,9 +21,11 @@ from datetime import datetime
 from typing import Annotated, Any
 
 from fastapi import FastAPI, HTTPException, Path, status
+from fastapi.responses import HTMLResponse
 from pydantic import BaseModel
 
 from robot_agent.contract.messages import AGENT_NAME_PATTERN
+from service import report
 from service.engine import Engine
 from service.storage.credentials import ID_HEX, CredentialRow
 from service.storage.sql import LEASE_LOSSES
@@ -103,6 +107,25 @@ def install_agent_routes(
         refused from now on."""
         need_admin()
         return _out(eng.identity.revoke(name, credential_id))
+
+    @app.get("/agents", response_class=HTMLResponse, include_in_schema=False,
+             dependencies=reading)
+    def agents_page() -> HTMLResponse:
+        active: dict[str, int] = {}
+        for c in eng.identity.list():
+            active[c.agent] = active.get(c.agent, 0) + int(c.active)
+        rows = [{
+            "name": a.name, "online": a.online,
+            "last_seen": a.last_seen.strftime("%Y-%m-%d %H:%M:%S"),
+            "first_seen": a.first_seen.strftime("%Y-%m-%d %H:%M:%S"),
+            "systems": "; ".join(f"{s}: {', '.join(a.capabilities.contexts.get(s, []))}"
+                                 for s in a.capabilities.systems),
+            "has_ground_truth": a.has_ground_truth, "max_leases": a.capabilities.max_leases,
+            "credentials": f"{active[a.name]} active" if active.get(a.name) else "none",
+        } for a in eng.list_agents()]
+        html = report.render("agents.html", {"flags": {}, "display": {}}, status="Agents",
+                             agents=rows)
+        return HTMLResponse(html, headers={"Cache-Control": "no-store"})
 
     @app.get("/api/campaigns/{campaign_id}/lease-endings", dependencies=reading,
              response_model=LeaseEndingsOut, tags=["campaigns"],

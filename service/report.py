@@ -1274,6 +1274,7 @@ _PAGES: dict[str, tuple[str, bool, bool]] = {
     "compare.html": ("compare", True, True),
     "index.html": ("index", False, True),
     "error.html": ("error", False, False),
+    "agents.html": ("agents", False, False),
     "trial.html": ("trial", False, True),
 }
 

@@ -485,3 +485,30 @@ def test_the_database_never_sees_a_refused_agent(strict: Server) -> None:
     with strict.store.db.read() as s:
         for table in ("agents", "leases", "executions"):
             assert s.execute(text(f"SELECT count(*) FROM {table}")).scalar() == 0
+
+
+def test_the_agents_page_shows_liveliness_and_last_pull_apart(server: Server) -> None:
+    _, token = server.engine.identity.issue("live-1")
+    hostile = {"systems": ["sim"], "contexts": {"sim": ["<script>alert(1)</script>"]}}
+    robot = server.session()
+    try:
+        kept = robot.liveliness().declare_token(wire.KEYS.agent("live-1"))
+        assert pull(robot, "live-1", token)[0] == "ok"
+        assert pull(server.client, "quiet-1", caps=hostile)[0] == "ok"  # no token
+        assert wait_for(lambda: server.agents()["live-1"].online)
+        app = create_app(server.engine.settings, engine=server.engine, start_engine=False)
+        with TestClient(app, raise_server_exceptions=False) as http:
+            page = http.get("/agents")
+        del kept
+    finally:
+        robot.close()
+    assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+    html = page.text
+    assert '<tr data-agent="live-1">' in html and '<tr data-agent="quiet-1">' in html
+    live = html.split('data-agent="live-1"')[1].split("</tr>")[0]
+    quiet = html.split('data-agent="quiet-1"')[1].split("</tr>")[0]
+    assert 'data-online="yes"' in live and "1 active" in live
+    assert 'data-online="no"' in quiet and "none" in quiet
+    assert "<script>alert(1)</script>" not in html and "&lt;script&gt;" in html
+    assert token not in html and token.split(".")[1] not in html
+    assert "Last pull" in html and "Online" in html
