@@ -76,6 +76,8 @@ class AgentOptions:
     ``pull_timeout`` / ``report_timeout``: Zenoh query timeouts. ``backoff_min`` /
     ``backoff_max``: bounds of the exponential backoff between empty pulls and between report
     retries. ``stop_grace``: how long a stopping agent keeps retrying its last report.
+    ``credential``: the token the server's admin issued for ``name`` (sent in every request,
+    never logged or shown in a repr); None: send none.
     """
 
     name: str
@@ -89,6 +91,7 @@ class AgentOptions:
     backoff_min: float = 0.2
     backoff_max: float = 5.0
     stop_grace: float = 10.0
+    credential: str | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         wire.KeyExprs(self.key_prefix).agent(self.name)  # raises ProtocolError on a bad name
@@ -100,6 +103,10 @@ class AgentOptions:
             raise ValueError("need 0 < backoff_min <= backoff_max")
         if self.pull_timeout <= 0 or self.report_timeout <= 0:
             raise ValueError("timeouts must be positive")
+        if self.credential is not None and not (
+            self.credential.strip() and self.credential.isascii() and self.credential.isprintable()
+        ):
+            raise ValueError("the credential must be printable ASCII text, not empty")
 
 
 @dataclass
@@ -142,7 +149,8 @@ class Agent:
         self._stop = threading.Event()
         self._session: zenoh.Session | None = None
         self._request = wire.encode(
-            wire.JobRequest(agent=options.name, capabilities=self.capabilities)
+            wire.JobRequest(agent=options.name, capabilities=self.capabilities,
+                            credential=options.credential)
         )
 
     # -- control ----------------------------------------------------------------------------
@@ -319,6 +327,7 @@ class Agent:
                     agent=self.options.name,
                     started_at=started,
                     finished_at=finished,
+                    credential=self.options.credential,
                 )
                 if not self._report(result):
                     return  # the job is gone (or we are stopping): do not run the rest
@@ -451,7 +460,8 @@ class _Renewer:
 
     def __init__(self, agent: Agent, job: wire.Job) -> None:
         self._agent = agent
-        self._payload = wire.encode(wire.LeaseRenew(job_id=job.job_id, agent=agent.options.name))
+        self._payload = wire.encode(wire.LeaseRenew(job_id=job.job_id, agent=agent.options.name,
+                                                    credential=agent.options.credential))
         left = (job.lease_expires_at - _now()).total_seconds()
         # A clock skewed against the server's only makes renewals more frequent.
         self.interval = min(RENEW_MAX_SECONDS, max(RENEW_MIN_SECONDS, left / 3.0))

@@ -78,6 +78,15 @@ class Settings(BaseSettings):
     lease_seconds: float = Field(
         default=30.0, gt=0, description="a job not reported within this is handed out again"
     )
+    require_agent_credentials: bool = Field(
+        default=False,
+        description="refuse Zenoh requests without a valid per-agent credential (issued with "
+        "POST /api/agents/{name}/credentials); off: only names that have one need it",
+    )
+    agent_max_leases: int = Field(
+        default=8, ge=1, le=64,
+        description="most leases one agent holds at once, whatever its max_leases capability",
+    )
     agent_backoff_min_seconds: float = Field(default=0.5, gt=0)
     agent_backoff_max_seconds: float = Field(default=30.0, gt=0)
 
@@ -128,6 +137,14 @@ class Settings(BaseSettings):
                 "agent_backoff_min_seconds must not exceed agent_backoff_max_seconds "
                 f"({self.agent_backoff_min_seconds} > {self.agent_backoff_max_seconds})"
             )
+        return self
+
+    @model_validator(mode="after")
+    def _credentials_need_an_admin(self) -> Settings:
+        # Credentials are issued with the admin token; without one no agent could ever pull.
+        if self.require_agent_credentials and self.api_token is None:
+            raise ValueError("APETUNE_REQUIRE_AGENT_CREDENTIALS needs APETUNE_API_TOKEN: agent "
+                             "credentials are issued with the admin token")
         return self
 
     @property

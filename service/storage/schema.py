@@ -17,6 +17,8 @@ loses nothing:
    ``execution_failures`` itself is new, so ``create_all`` makes it on an old database.
 6. the ``execution_conflicts`` table (conflicting second results), a table of its own so that
    no existing table changes: ``create_all`` makes it, the step only checks it is there.
+7. ``agents.presence_at`` (liveliness confirmations, ``service.identity``); the
+   ``agent_credentials`` table is new, so ``create_all`` makes it.
 
 Two servers starting on one PostgreSQL database serialise the upgrade on an advisory lock;
 SQLite writers of one process share the file's lock, and each step's ``ALTER`` is checked
@@ -105,8 +107,15 @@ def _add_conflicts_table(conn: Connection, sqlite: bool) -> None:
     ConflictModel.__table__.create(conn, checkfirst=True)  # type: ignore[attr-defined]
 
 
+def _add_agent_presence(conn: Connection, sqlite: bool) -> None:
+    # Old rows have no liveliness evidence: NULL reads as offline until a token is seen.
+    if "presence_at" not in _columns(conn, "agents"):
+        conn.exec_driver_sql("ALTER TABLE agents ADD COLUMN presence_at "
+                             + ("DATETIME" if sqlite else "TIMESTAMP WITH TIME ZONE"))
+
+
 STEPS = (_add_validation_columns, _metrics_as_json, _widen_system, _add_campaign_options,
-         _add_failures, _add_conflicts_table)
+         _add_failures, _add_conflicts_table, _add_agent_presence)
 
 
 def create_schema(db: Database) -> None:
