@@ -27,7 +27,7 @@ class AgentSettings(BaseSettings):
     agent_backoff_min_seconds: float = Field(default=0.5, gt=0)
     #: an agent started by hand should pick up a new campaign within seconds
     agent_backoff_max_seconds: float = Field(default=DEFAULT_BACKOFF_MAX_SECONDS, gt=0)
-    #: the credential the server's admin issued for this agent's name (PROTOCOL.md §4.7)
+    #: the credential the server's admin issued for this agent's name (PROTOCOL.md §4.8)
     agent_token: SecretStr | None = None
 
     @model_validator(mode="after")

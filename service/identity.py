@@ -1,4 +1,4 @@
-"""Who an agent is: per-agent credentials checked on every Zenoh request (PROTOCOL.md §4.7).
+"""Who an agent is: per-agent credentials checked on every Zenoh request (PROTOCOL.md §4.8).
 
 The admin issues a credential for an agent name through the REST API (with the admin token);
 the agent sends its token in the optional ``credential`` field of every ``job_request`` and

@@ -285,7 +285,7 @@ class JobRequest(_Message):
     kind: Literal["job_request"] = "job_request"
     agent: AgentName
     capabilities: Capabilities
-    #: the agent's credential (``docs/PROTOCOL.md`` §4.7); optional unless the server requires it
+    #: the agent's credential (``docs/PROTOCOL.md`` §4.8); optional unless the server requires it
     credential: Credential
 
 
