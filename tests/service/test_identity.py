@@ -156,6 +156,29 @@ def test_without_a_credential_when_required_nothing_is_leased_or_stored(strict: 
     assert [a.name for a in strict.store.list_agents()] == ["sim-1"]
 
 
+def test_a_lease_renewal_needs_the_credential_too(strict: Server) -> None:
+    """A heartbeat (PROTOCOL §3.6) acts on a lease like a report: refused without the name's
+    credential, so nobody can keep another agent's lease alive."""
+    strict.queue()
+    _, token = strict.engine.identity.issue("sim-1")
+    kind, reply = pull(strict.client, "sim-1", token)
+    assert kind == "ok" and reply.job is not None
+    before = strict.store.get_lease(reply.job.job_id).expires_at
+
+    def renew(credential: Any) -> tuple[str, Any]:
+        obj: dict[str, Any] = {"version": 1, "kind": "lease_renew", "job_id": reply.job.job_id,
+                               "agent": "sim-1"}
+        if credential is not None:
+            obj["credential"] = credential
+        return ask(strict.client, wire.JOBS_RENEW, json.dumps(obj).encode())
+
+    refused(renew(None))
+    refused(renew("x" + token))
+    assert strict.store.get_lease(reply.job.job_id).expires_at == before
+    kind, state = renew(token)
+    assert kind == "ok" and state.active
+
+
 def test_a_token_is_stored_only_as_its_hash_and_listed_without_secrets(strict: Server) -> None:
     row, token = strict.engine.identity.issue("sim-1")
     with strict.store.db.read() as s:
