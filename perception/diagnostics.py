@@ -21,6 +21,12 @@ predicted covariance ``S = H P⁻ Hᵀ + R`` (``run_akf(..., innovations=True)``
   ``ρ_k`` per axis at lags ``k = 1..L`` over the sequence of updates, and the Ljung-Box
   statistic ``n (n + 2) Σ_k ρ_k² / (n - k)`` summed over axes, χ²(m L) (its p-value). A filter
   that lags the truth (too little Q, too much R) has positively correlated innovations.
+* **Consistency under sub-sampling** (``variance_ratio``): the whitened innovations summed
+  over non-overlapping blocks of ``block`` updates have covariance ``block · I`` for a
+  consistent filter; the ratio of their mean squared norm to ``block · m`` is the NIS of the
+  sub-sampled sequence (the variance-ratio test of Lo and MacKinlay 1988, per axis pooled).
+  Errors that persist over many updates (slow drifts) push it above 1 even where the
+  lag-1 autocorrelation is small.
 * **Gaps**: APE accumulated while the filter predicts without observations is the model's
   guess, not a measurement. ``silent_ape_share`` is the share of the APE integral over filter
   steps without an observation; ``gap_ape_share`` only over *gaps*, silent stretches longer
@@ -51,6 +57,7 @@ DIAGNOSTIC_NAMES: tuple[str, ...] = (
     "rho1",
     "rho_max",
     "ljung_box_p",
+    "variance_ratio",
     "silent_ape_share",
     "gap_ape_share",
     "longest_gap_s",
@@ -126,6 +133,17 @@ def ljung_box_p(rho: np.ndarray, n: int) -> float:
     k = np.arange(1, lags + 1)[:, None]
     q = n * (n + 2) * np.nansum(rho**2 / (n - k))
     return float(stats.chi2.sf(q, lags * rho.shape[1]))
+
+
+def variance_ratio(nu: np.ndarray, block: int = 10) -> float:
+    """Mean squared norm of the sums of ``nu`` (n, m) over non-overlapping blocks of ``block``
+    rows, divided by ``block · m``: 1 for white N(0, I) rows; NaN with fewer than two blocks."""
+    nu = np.asarray(nu, dtype=float)
+    k = nu.shape[0] // block
+    if k < 2:
+        return float("nan")
+    sums = nu[: k * block].reshape(k, block, -1).sum(axis=1)
+    return float(np.mean(np.sum(sums**2, axis=-1)) / (block * nu.shape[1]))
 
 
 def silent_stretches(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -208,6 +226,7 @@ def diagnostics(
         "rho1": rho1,
         "rho_max": rho_max,
         "ljung_box_p": lb,
+        "variance_ratio": variance_ratio(nu),
         **gap_stats(t, mask, trace.p_trace[0], gap_factor, min_gap_s),
     }
     return {k: out[k] for k in DIAGNOSTIC_NAMES}

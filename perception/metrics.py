@@ -24,11 +24,13 @@ still reported, but it is flagged and excluded from rankings.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from perception.akf import FilterTrace
+from perception.diagnostics import DIAGNOSTIC_NAMES, aggregate_diagnostics, diagnostics_batch
 
 
 @dataclass(frozen=True)
@@ -89,7 +91,53 @@ METRICS: dict[str, MetricSpec] = {m.name: m for m in (
     MetricSpec("n_obs", "observations", "observations", "maximize",
                "observations the filter received (a trial with a 0 is dropped)",
                minimum=0.0, maximum=1e9, integer=True),
+    # Consistency diagnostics (perception.diagnostics), optional: computed from the same
+    # filter run, no ground truth; a trial's are pooled by aggregate_optional. "direction"
+    # only orders a table: none of them is an objective.
+    MetricSpec("n_innovations", "updates", "updates", "maximize",
+               "filter updates (observations) the diagnostics were computed from",
+               minimum=0.0, maximum=1e9, integer=True, core=False),
+    MetricSpec("nis_mean", "NIS", "dimensionless", "minimize",
+               "mean normalised innovation squared eᵀ S⁻¹ e (χ²(m): m for a consistent filter)",
+               minimum=0.0, core=False),
+    MetricSpec("nis_ratio", "NIS / m", "dimensionless", "minimize",
+               "mean NIS over its expectation m: 1 when consistent, > 1 over-confident "
+               "(APE under-reports), < 1 pessimistic", minimum=0.0, core=False),
+    MetricSpec("nis_log_ratio", "|ln NIS/m|", "dimensionless", "minimize",
+               "consistency cost of Chen et al. 2018: |ln(NIS / m)|", minimum=0.0, core=False),
+    MetricSpec("nis_p", "NIS p", "probability", "maximize",
+               "two-sided χ²(n·m) p-value of the summed NIS", minimum=0.0, maximum=1.0,
+               core=False),
+    MetricSpec("nis_window_outside", "NIS windows out", "share", "minimize",
+               "share of 20-update windows whose mean NIS is outside the 95 % χ² band",
+               minimum=0.0, maximum=1.0, core=False),
+    MetricSpec("rho1", "ρ₁", "dimensionless", "minimize",
+               "lag-1 autocorrelation of the whitened innovations (mean over axes); "
+               "0 for a consistent filter, > 0 when it lags", minimum=-1.0, maximum=1.0,
+               core=False),
+    MetricSpec("rho_max", "max |ρ|", "dimensionless", "minimize",
+               "largest |autocorrelation| of the whitened innovations at lags 1-5",
+               minimum=0.0, maximum=1.0, core=False),
+    MetricSpec("ljung_box_p", "Ljung-Box p", "probability", "maximize",
+               "p-value of the Ljung-Box whiteness test (lags 1-5, axes pooled)",
+               minimum=0.0, maximum=1.0, core=False),
+    MetricSpec("variance_ratio", "variance ratio", "dimensionless", "minimize",
+               "NIS of the whitened innovations summed over blocks of 10 updates, over its "
+               "expectation (1 when consistent; > 1 for slow, persistent errors)",
+               minimum=0.0, core=False),
+    MetricSpec("silent_ape_share", "APE silent", "share", "minimize",
+               "share of the APE integral over filter steps without an observation",
+               minimum=0.0, maximum=1.0, core=False),
+    MetricSpec("gap_ape_share", "APE in gaps", "share", "minimize",
+               "share of the APE integral through gaps (silent stretches longer than "
+               "max(0.1 s, 3× the median update interval))", minimum=0.0, maximum=1.0,
+               core=False),
+    MetricSpec("longest_gap_s", "longest gap", "s", "minimize",
+               "longest stretch without an observation", minimum=0.0, core=False),
 )}
+
+#: The optional metrics an execution may also report, in display order.
+OPTIONAL_METRIC_NAMES: tuple[str, ...] = tuple(n for n, m in METRICS.items() if not m.core)
 
 #: Names of the metrics :func:`compute_metrics` produces, in that order.
 METRIC_NAMES: tuple[str, ...] = ("sse", "ape", "sol", "aol", "n_obs")
@@ -100,6 +148,8 @@ class ExecutionMetrics:
     """Metrics of a set of executions; every field has the same shape (e.g. (B,) or (K, N)).
 
     ``sse`` is NaN where there was no ground truth; ``aol`` is NaN where ``n_obs == 0``.
+    ``extras`` holds optional metrics of :data:`METRICS` (the consistency diagnostics), each
+    of the same shape, when they were computed (``compute_metrics(..., diagnostics=True)``).
     """
 
     sse: np.ndarray
@@ -107,23 +157,35 @@ class ExecutionMetrics:
     sol: np.ndarray
     aol: np.ndarray
     n_obs: np.ndarray
+    extras: Mapping[str, np.ndarray] = field(default_factory=dict)
+
+    def _map(self, fn) -> ExecutionMetrics:
+        return ExecutionMetrics(*(fn(getattr(self, f)) for f in METRIC_NAMES),
+                                extras={k: fn(v) for k, v in self.extras.items()})
 
     def reshape(self, *shape: int) -> ExecutionMetrics:
-        return ExecutionMetrics(*(np.reshape(getattr(self, f), shape) for f in METRIC_NAMES))
+        return self._map(lambda a: np.reshape(a, shape))
 
     def trial(self, k: int) -> ExecutionMetrics:
         """Trial ``k`` of a (K, N) set, kept two-dimensional: shape (1, N)."""
-        return ExecutionMetrics(*(np.asarray(getattr(self, f))[k : k + 1] for f in METRIC_NAMES))
+        return self._map(lambda a: np.asarray(a)[k : k + 1])
 
     def row(self, i: int) -> dict[str, float]:
-        """Execution ``i`` of a flat (B,) set as plain floats (for JSON and storage)."""
-        return {f: float(getattr(self, f)[i]) for f in METRIC_NAMES}
+        """Execution ``i`` of a flat (B,) set as plain floats (for JSON and storage), the
+        extras included."""
+        out = {f: float(getattr(self, f)[i]) for f in METRIC_NAMES}
+        out.update({k: float(v[i]) for k, v in self.extras.items()})
+        return out
 
     @staticmethod
     def stack(items: list[ExecutionMetrics]) -> ExecutionMetrics:
-        """Concatenate flat (B_i,) sets along the first axis."""
+        """Concatenate flat (B_i,) sets along the first axis; extras only when every part
+        has them."""
+        common = set.intersection(*(set(m.extras) for m in items)) if items else set()
         return ExecutionMetrics(
-            *(np.concatenate([np.ravel(getattr(m, f)) for m in items]) for f in METRIC_NAMES)
+            *(np.concatenate([np.ravel(getattr(m, f)) for m in items]) for f in METRIC_NAMES),
+            extras={k: np.concatenate([np.ravel(m.extras[k]) for m in items])
+                    for k in OPTIONAL_METRIC_NAMES if k in common},
         )
 
 
@@ -171,16 +233,22 @@ def compute_metrics(
     truth: np.ndarray | None = None,
     truth_t: np.ndarray | None = None,
     start: float | None = None,
+    diagnostics: bool = False,
 ) -> ExecutionMetrics:
     """All metrics of B executions from their filter ``trace`` and optional ground truth.
 
     By default the whole execution is scored. ``start`` (s) scores only ``t >= start``; what
     comes before (e.g. the standing second that initialises the AKF, Sec. IV-D) is then
-    filtered but not scored.
+    filtered but not scored. ``diagnostics=True`` also computes the consistency diagnostics
+    (``perception.diagnostics``, over the same scored steps) into ``extras``; the trace must
+    then keep its innovations (``run_akf(..., innovations=True)``).
     """
     if start is not None and start > t[0]:
         keep = t >= start - 1e-9
-        trace = FilterTrace(trace.x[:, keep], trace.p_trace[:, keep], trace.loglik[:, keep])
+        e, S = trace.innovation, trace.innovation_cov
+        trace = FilterTrace(trace.x[:, keep], trace.p_trace[:, keep], trace.loglik[:, keep],
+                            None if e is None else e[:, keep],
+                            None if S is None else S[:, keep])
         t = t[keep]
         if truth is not None and truth_t is None:
             truth = truth[:, keep]
@@ -198,7 +266,40 @@ def compute_metrics(
         if truth is not None
         else np.full(trace.x.shape[0], np.nan)
     )
-    return ExecutionMetrics(sse=err, ape=ape, sol=sol, aol=aol, n_obs=n_obs)
+    extras: dict[str, np.ndarray] = {}
+    if diagnostics:
+        rows = diagnostics_batch(trace, t)
+        extras = {k: np.array([r[k] for r in rows], dtype=float) for k in DIAGNOSTIC_NAMES}
+    return ExecutionMetrics(sse=err, ape=ape, sol=sol, aol=aol, n_obs=n_obs, extras=extras)
+
+
+def aggregate_optional(executions: Sequence[Mapping[str, float | None]]) -> dict[str, float]:
+    """A trial's optional metrics from its executions' reports (None or NaN: undefined).
+
+    The consistency diagnostics are pooled as :func:`perception.diagnostics.
+    aggregate_diagnostics` does (NIS over every update, p-values by Fisher's method, the
+    longest gap the maximum) when every execution reported them; any other optional metric is
+    the plain mean when every execution reported a finite value. Undefined results are left
+    out.
+    """
+    def num(v: object) -> float:
+        return float("nan") if v is None else float(v)  # type: ignore[arg-type]
+
+    out: dict[str, float] = {}
+    if executions and all(all(k in r for k in DIAGNOSTIC_NAMES) for r in executions):
+        rows = [{k: num(r[k]) for k in DIAGNOSTIC_NAMES} for r in executions]
+        # m (the observation's dimension) as the executions computed it: NIS / (NIS / m)
+        dims = [r["nis_mean"] / r["nis_ratio"] for r in rows
+                if np.isfinite(r["nis_mean"]) and r["nis_ratio"] > 0]
+        pooled = aggregate_diagnostics(rows, m=round(dims[0]) if dims else 3)
+        out.update({k: v for k, v in pooled.items() if np.isfinite(v)})
+    for name, spec in METRICS.items():
+        if spec.core or name in DIAGNOSTIC_NAMES:
+            continue
+        vals = [num(r.get(name)) for r in executions]
+        if vals and all(np.isfinite(vals)):
+            out[name] = float(np.mean(vals))
+    return out
 
 
 @dataclass(frozen=True)

@@ -65,12 +65,15 @@ def filter_recordings(
     recordings: list[Recording],
     params: dict[str, int | float],
     akf: AKFConfig,
+    innovations: bool = False,
 ) -> tuple[np.ndarray, FilterTrace]:
     """Replay ``recordings`` (N) through ``backend`` with ``params`` and filter all of them at
-    once: the filter clock ``t`` (T,) in s, covering the longest recording, and the trace."""
+    once: the filter clock ``t`` (T,) in s, covering the longest recording, and the trace
+    (with its innovations when ``innovations``)."""
     t = np.arange(int(np.floor(max(r.duration for r in recordings) / akf.dt)) + 1) * akf.dt
     dense = [observations_on_clock(*backend.observe(r, params), t) for r in recordings]
-    trace = run_akf(np.stack([d[0] for d in dense]), np.stack([d[1] for d in dense]), akf)
+    trace = run_akf(np.stack([d[0] for d in dense]), np.stack([d[1] for d in dense]), akf,
+                    innovations=innovations)
     return t, trace
 
 
@@ -79,17 +82,20 @@ def score_recordings(
     trace: FilterTrace,
     recordings: list[Recording],
     start: float | None = None,
+    diagnostics: bool = False,
 ) -> ExecutionMetrics:
     """Metrics (N,) of a :func:`filter_recordings` trace, SSE against each recording's
-    differentiated motion capture (NaN without it), scored from ``start`` s on."""
+    differentiated motion capture (NaN without it), scored from ``start`` s on; with
+    ``diagnostics`` also the consistency diagnostics (the trace must keep its innovations)."""
     out = []
     for i, rec in enumerate(recordings):
         if rec.has_ground_truth:
             tv, v = reference_velocity(rec.mocap_t, rec.mocap_pose)
             keep = tv <= t[-1]
-            out.append(compute_metrics(t, trace.rows(i), v[None, keep], tv[keep], start=start))
+            out.append(compute_metrics(t, trace.rows(i), v[None, keep], tv[keep], start=start,
+                                       diagnostics=diagnostics))
         else:
-            out.append(compute_metrics(t, trace.rows(i), start=start))
+            out.append(compute_metrics(t, trace.rows(i), start=start, diagnostics=diagnostics))
     return ExecutionMetrics.stack(out)
 
 
@@ -99,8 +105,10 @@ def evaluate_recordings(
     params: dict[str, int | float],
     akf: AKFConfig,
     start: float | None = None,
+    diagnostics: bool = False,
 ) -> ExecutionMetrics:
     """Metrics (N,) of replaying ``recordings`` through ``backend`` with ``params``, scored
-    from ``start`` seconds on (None: the whole execution)."""
-    t, trace = filter_recordings(backend, recordings, params, akf)
-    return score_recordings(t, trace, recordings, start)
+    from ``start`` seconds on (None: the whole execution), with the consistency diagnostics
+    when ``diagnostics``."""
+    t, trace = filter_recordings(backend, recordings, params, akf, innovations=diagnostics)
+    return score_recordings(t, trace, recordings, start, diagnostics)

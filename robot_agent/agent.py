@@ -261,10 +261,11 @@ class Agent:
 
     def _run_job(self, job: wire.Job) -> None:
         self.stats.jobs += 1
-        if not self.capabilities.can_run(job.system, job.context):
+        if not self.capabilities.can_run(job.system, job.context, akf=job.akf):
             # The server should never do this; let the lease expire rather than fake results.
             log.error(
-                "job %s is %s/%s, which this robot cannot run", job.job_id, job.system, job.context
+                "job %s is %s/%s (filter %s), which this robot cannot run", job.job_id,
+                job.system, job.context, job.akf,
             )
             return
         log.info(
@@ -282,9 +283,13 @@ class Agent:
                 return
             started = _now()
             try:
+                # the preset only when the job names one: backends written before presets
+                # take no ``akf`` keyword (and never advertise a preset, so get no such job)
+                preset = {} if job.akf == wire.DEFAULT_FILTER else {"akf": job.akf}
                 metrics = wire.Metrics.from_values(
                     self.backend.run_execution(
-                        job.params, job.theta, seed, system=job.system, context=job.context
+                        job.params, job.theta, seed, system=job.system, context=job.context,
+                        **preset,
                     )
                 )
             except Exception as exc:  # includes metrics the contract cannot carry

@@ -6,7 +6,13 @@ execution of a trial: given the parameters (physical ``params`` and the same poi
 adaptive Kalman filter and returns that execution's metrics::
 
     {"sse": float (NaN without ground truth), "ape": float, "sol": float,
-     "aol": float (NaN when n_obs == 0), "n_obs": int}
+     "aol": float (NaN when n_obs == 0), "n_obs": int,
+     optional: the consistency diagnostics of the same filter run ("nis_ratio", "rho1",
+     "ljung_box_p", "gap_ape_share", ...: perception.metrics.OPTIONAL_METRIC_NAMES)}
+
+A job may ask for a named AKF preset (``akf``, one of ``Capabilities.filters``); a backend that
+offers more than the default filter takes it as the keyword ``akf`` of ``run_execution`` (the
+agent passes it only when it is not ``"default"``, so older backends keep working).
 
 The agent (``robot_agent.agent``) does everything else: pulling jobs, leases, reporting with
 retries, liveliness. Backends are called from the agent's main thread, one execution at a time.
@@ -48,7 +54,7 @@ from typing import Any
 
 import numpy as np
 
-from robot_agent.contract.messages import Capabilities
+from robot_agent.contract.messages import DEFAULT_FILTER, Capabilities
 
 #: The metric keys every backend returns (same as perception.metrics.METRIC_NAMES).
 METRIC_KEYS: tuple[str, ...] = ("sse", "ape", "sol", "aol", "n_obs")
@@ -70,12 +76,13 @@ class RobotBackend(ABC):
         *,
         system: str,
         context: str,
+        akf: str = "default",
     ) -> dict[str, float]:
         """Run one execution with these parameters and return its metrics (see module doc).
 
-        ``system``/``context`` are one of the pairs in :meth:`capabilities`. Deterministic in
-        ``seed`` for a simulated robot; a real robot is as repeatable as the world allows.
-        Raises on a failure that is not the parameters' fault.
+        ``system``/``context`` are one of the pairs in :meth:`capabilities`, ``akf`` one of
+        its ``filters``. Deterministic in ``seed`` for a simulated robot; a real robot is as
+        repeatable as the world allows. Raises on a failure that is not the parameters' fault.
         """
 
     def close(self) -> None:  # noqa: B027 - an optional hook, not part of the contract
@@ -93,6 +100,13 @@ class SystemBackend(RobotBackend):
     (``tuner.odometry.OdometrySystem``) get, for each execution, the recording drawn from that
     execution's seed, so two agents given the same seed replay the same drive; the last
     ``recording_cache`` recordings are kept because campaigns reuse seeds across trials.
+
+    Every execution also reports its consistency diagnostics (``perception.diagnostics``,
+    from the same filter run) where the system supports them (``diagnostics`` field: the
+    built-in sim, VO and LO). ``filters`` are the AKF presets offered (default: every one of
+    ``perception.akf.AKF_PRESETS``; one given filter ``akf=`` in ``options``: the default
+    only); a preset applies its adaptation rules to the system's declared filter settings
+    (``tuner.registry.FilterSettings``: rate, bounds, windows).
     """
 
     def __init__(
@@ -102,6 +116,7 @@ class SystemBackend(RobotBackend):
         *,
         ground_truth: bool = True,
         recording_cache: int = 32,
+        filters: Sequence[str] | None = None,
         **options: object,
     ) -> None:
         from tuner.registry import SYSTEMS
@@ -110,12 +125,15 @@ class SystemBackend(RobotBackend):
         if not names:
             raise ValueError("SystemBackend needs at least one context")
         self.spec = SYSTEMS.get(system)
+        self._options = dict(options)
+        self.filters = self._offered_filters(filters, "akf" not in options)
         # Built eagerly so a bad system/context fails at agent start-up, not at the first job;
         # keyed by the canonical context ('dnrc' -> 'DNRC'), which is what is advertised.
         self._by_context = {
-            (canon := self.spec.normalise_context(c)): self.spec.make(canon, **options)
+            (canon := self.spec.normalise_context(c)): self._build(canon, DEFAULT_FILTER)
             for c in names
         }
+        self._variants: dict[tuple[str, str], Any] = {}
         self.system = system
         self.ground_truth = bool(ground_truth) and all(
             s.has_ground_truth for s in self._by_context.values()
@@ -123,11 +141,48 @@ class SystemBackend(RobotBackend):
         self._recordings: OrderedDict[tuple[str, int], object] = OrderedDict()
         self._recording_cache = max(1, int(recording_cache))
 
+    @staticmethod
+    def _offered_filters(filters: Sequence[str] | None, presets: bool) -> list[str]:
+        from perception.akf import AKF_PRESETS
+
+        offered = list(AKF_PRESETS) if filters is None else list(dict.fromkeys(filters))
+        unknown = [f for f in offered if f not in AKF_PRESETS]
+        if unknown or not offered:
+            raise ValueError(f"unknown AKF preset {', '.join(unknown) or '(none)'}; choose "
+                             f"from {', '.join(AKF_PRESETS)}")
+        if not presets and offered != [DEFAULT_FILTER]:
+            raise ValueError("a backend given its own filter (akf=...) offers no preset")
+        return offered
+
+    def _build(self, context: str, preset: str) -> Any:
+        """The system of ``context`` filtering with ``preset`` (diagnostics on)."""
+        from perception.akf import AKF_PRESETS
+
+        options = dict(self._options)
+        if preset != DEFAULT_FILTER:
+            options["akf"] = self.spec.filter.akf_config(**AKF_PRESETS[preset])
+        target = self.spec.make(context, **options)
+        if hasattr(target, "diagnostics"):
+            target.diagnostics = True
+        return target
+
+    def _target(self, context: str, preset: str) -> Any:
+        """The built system of (context, preset), built once; None when not offered."""
+        if context not in self._by_context or preset not in self.filters:
+            return None
+        if preset == DEFAULT_FILTER:
+            return self._by_context[context]
+        key = (context, preset)
+        if key not in self._variants:
+            self._variants[key] = self._build(context, preset)
+        return self._variants[key]
+
     def capabilities(self) -> Capabilities:
         return Capabilities(
             systems=[self.system],
             contexts={self.system: sorted(self._by_context)},
             has_ground_truth=self.ground_truth,
+            filters=list(self.filters),
         )
 
     def run_execution(
@@ -138,12 +193,13 @@ class SystemBackend(RobotBackend):
         *,
         system: str,
         context: str,
+        akf: str = DEFAULT_FILTER,
     ) -> dict[str, float]:
-        target = self._by_context.get(context)
-        if system != self.system or target is None:
+        target = self._target(context, akf) if system == self.system else None
+        if target is None:
             raise ValueError(
-                f"this backend runs {self.system}/{sorted(self._by_context)}, "
-                f"not {system}/{context}"
+                f"this backend runs {self.system}/{sorted(self._by_context)} with filters "
+                f"{self.filters}, not {system}/{context} with {akf}"
             )
         if getattr(target, "record", False):
             self._use_recording_of_seed(target, context, int(seed))
@@ -151,7 +207,7 @@ class SystemBackend(RobotBackend):
 
     def _run_one(self, target: Any, params: Mapping[str, float | int], seed: int) -> dict:
         """One execution of the job's ``params`` on ``target``, seeded, SSE hidden without
-        ground truth."""
+        ground truth; the diagnostics come from the same filter run as the metrics."""
         target.space.to_theta(params)  # refuses missing, unknown or out-of-range parameters
         values = target.space.values(params)[None, :]
         row = target.run(values, 1, np.random.default_rng(int(seed))).reshape(1).row(0)
@@ -182,9 +238,8 @@ class ReplayBackend(SystemBackend):
     advertised when every recording has motion capture.
     """
 
-    def __init__(self, recordings: Sequence[object], *, ground_truth: bool = True) -> None:
-        from tuner.odometry import replay_system
-
+    def __init__(self, recordings: Sequence[object], *, ground_truth: bool = True,
+                 filters: Sequence[str] | None = None) -> None:
         groups: dict[tuple[str, str], list[object]] = {}
         for rec in recordings:
             groups.setdefault((rec.kind, rec.context), []).append(rec)  # type: ignore[attr-defined]
@@ -195,10 +250,24 @@ class ReplayBackend(SystemBackend):
             raise ValueError(f"recordings of several systems {sorted(systems)}; one agent "
                              "replays one system")
         self.system = next(iter(systems))
+        from tuner.registry import SYSTEMS
+
+        self.spec = SYSTEMS.get(self.system)
+        self._options = {}
+        self.filters = self._offered_filters(filters, True)
         self._pools = {ctx: list(recs) for (_, ctx), recs in groups.items()}
-        self._by_context = {ctx: replay_system(recs) for ctx, recs in self._pools.items()}
+        self._by_context = {ctx: self._build(ctx, DEFAULT_FILTER) for ctx in self._pools}
+        self._variants = {}
         self.ground_truth = bool(ground_truth) and all(
             s.has_ground_truth for s in self._by_context.values())
+
+    def _build(self, context: str, preset: str) -> Any:
+        from perception.akf import AKF_PRESETS
+        from tuner.odometry import replay_system
+
+        options = ({} if preset == DEFAULT_FILTER
+                   else {"akf": self.spec.filter.akf_config(**AKF_PRESETS[preset])})
+        return replay_system(self._pools[context], diagnostics=True, **options)
 
     def run_execution(
         self,
@@ -208,11 +277,12 @@ class ReplayBackend(SystemBackend):
         *,
         system: str,
         context: str,
+        akf: str = DEFAULT_FILTER,
     ) -> dict[str, float]:
-        target = self._by_context.get(context)
-        if system != self.system or target is None:
-            raise ValueError(f"this backend replays {self.system}/{sorted(self._by_context)}, "
-                             f"not {system}/{context}")
+        target = self._target(context, akf) if system == self.system else None
+        if target is None:
+            raise ValueError(f"this backend replays {self.system}/{sorted(self._by_context)} "
+                             f"with filters {self.filters}, not {system}/{context} with {akf}")
         pool = self._pools[context]
         target.recordings = [pool[int(seed) % len(pool)]]  # type: ignore[attr-defined]
         return self._run_one(target, params, seed)
@@ -251,6 +321,7 @@ class TrivialBackend(RobotBackend):
         *,
         system: str,
         context: str,
+        akf: str = DEFAULT_FILTER,
     ) -> dict[str, float]:
         digest = hashlib.blake2b(struct.pack("<q", int(seed) & (2**63 - 1)), digest_size=8)
         noise = int.from_bytes(digest.digest(), "little") / 2.0**64  # uniform [0, 1)

@@ -107,8 +107,9 @@ def agent_contexts(robot: str, model: str | None, context: list[str] | None) -> 
 
 
 def make_backend(robot: str, contexts: list[str], ground_truth: bool,
-                 recordings: Path | None = None):
-    """The backend of ``--robot`` (built eagerly: a bad system or context fails at start-up)."""
+                 recordings: Path | None = None, filters: list[str] | None = None):
+    """The backend of ``--robot`` (built eagerly: a bad system or context fails at start-up);
+    ``filters`` the AKF presets it offers (None: all)."""
     from robot_agent.backends import ReplayBackend, SystemBackend, TrivialBackend
 
     if robot == REPLAY:
@@ -116,12 +117,13 @@ def make_backend(robot: str, contexts: list[str], ground_truth: bool,
 
         if recordings is None:
             raise ValueError("--robot replay needs --recordings DIR")
-        return ReplayBackend(load_recordings(recordings), ground_truth=ground_truth)
+        return ReplayBackend(load_recordings(recordings), ground_truth=ground_truth,
+                             filters=filters)
     if recordings is not None:
         raise ValueError("--recordings goes with --robot replay")
     if robot == TRIVIAL:
         return TrivialBackend({"sim": contexts or ["*"]}, ground_truth=ground_truth)
-    return SystemBackend(robot, contexts, ground_truth=ground_truth)
+    return SystemBackend(robot, contexts, ground_truth=ground_truth, filters=filters)
 
 
 def make_command_backend(
@@ -133,6 +135,7 @@ def make_command_backend(
     timeout: float,
     keep_outputs: Path | None,
     shell: bool,
+    filters: list[str] | None = None,
 ):
     """The command backend (``robot_agent.command``) of ``--run``: system ``robot`` from the
     registry, the contexts given (default: all of the system's); ValueError if anything is off."""
@@ -143,7 +146,7 @@ def make_command_backend(
     truth = ground_truth_source(ground_truth_from) if ground_truth_from is not None else None
     return CommandBackend(
         spec, run, contexts=[c for c in context or [] if c] or None, ground_truth=truth,
-        timeout_s=timeout, keep_outputs=keep_outputs, shell=shell,
+        timeout_s=timeout, keep_outputs=keep_outputs, shell=shell, filters=filters,
     )
 
 
@@ -238,6 +241,12 @@ def agent(
             "[default: APETUNE_AGENT_BACKOFF_MAX_SECONDS or 5]"
         ),
     ] = None,
+    akf: Annotated[
+        list[str] | None,
+        typer.Option(metavar="PRESET", help="AKF preset this robot filters with: default "
+                     "(this product's) or paper (Eq. 12 as printed); repeatable "
+                     "[default: both]; a campaign's preset reaches it through the job"),
+    ] = None,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="debug logging")] = False,
 ) -> None:
     """Run a robot agent: pull jobs over Zenoh, run executions, report metrics."""
@@ -286,11 +295,11 @@ def agent(
                 raise ValueError("--run takes its contexts in --context")
             backend = make_command_backend(
                 robot, context, run, ground_truth_from=ground_truth_from, timeout=timeout,
-                keep_outputs=keep_outputs, shell=shell,
+                keep_outputs=keep_outputs, shell=shell, filters=akf,
             )
         else:
             contexts = agent_contexts(robot, model, context)
-            backend = make_backend(robot, contexts, ground_truth, recordings)
+            backend = make_backend(robot, contexts, ground_truth, recordings, filters=akf)
         backoff_max = settings.agent_backoff_max_seconds if max_backoff is None else max_backoff
         options = AgentOptions(
             name=name or default_agent_name(robot),

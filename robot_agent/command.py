@@ -70,7 +70,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from perception.akf import run_akf
+from perception.akf import AKF_PRESETS, AKFConfig, run_akf
 from perception.metrics import compute_metrics
 from perception.odometry import observations_on_clock
 from perception.poses import body_twist, planar_body_velocity
@@ -143,6 +143,7 @@ class CommandBackend(RobotBackend):
         timeout_s: float = 600.0,
         keep_outputs: Path | None = None,
         shell: bool = False,
+        filters: Sequence[str] | None = None,
     ) -> None:
         # The spec itself guarantees a known state and one max_accel per state axis.
         if not (math.isfinite(timeout_s) and timeout_s > 0):
@@ -151,6 +152,13 @@ class CommandBackend(RobotBackend):
         self.timeout_s = float(timeout_s)
         self.shell = bool(shell)
         self.akf = spec.filter.akf_config()
+        # the presets' adaptation rules on this system's declared filter settings
+        offered = list(AKF_PRESETS) if filters is None else list(dict.fromkeys(filters))
+        unknown = [f for f in offered if f not in AKF_PRESETS]
+        if unknown or not offered:
+            raise ValueError(f"unknown AKF preset {', '.join(unknown) or '(none)'}; choose "
+                             f"from {', '.join(AKF_PRESETS)}")
+        self._filters = {name: spec.filter.akf_config(**AKF_PRESETS[name]) for name in offered}
         names = spec.space.names
         clash = sorted(set(names) & set(RESERVED_PLACEHOLDERS))
         if clash:
@@ -193,6 +201,7 @@ class CommandBackend(RobotBackend):
             systems=[self.spec.name],
             contexts={self.spec.name: list(self.contexts)},
             has_ground_truth=self.has_ground_truth,
+            filters=list(self._filters),
         )
 
     def run_execution(
@@ -203,9 +212,14 @@ class CommandBackend(RobotBackend):
         *,
         system: str,
         context: str,
+        akf: str = "default",
     ) -> dict[str, float]:
-        """Run the command once with ``params`` and return its metrics; raises
+        """Run the command once with ``params`` and return its metrics (with the consistency
+        diagnostics of the same filter run, filtered with preset ``akf``); raises
         :class:`ExecutionFailed` when the execution yields no usable odometry."""
+        if akf not in self._filters:
+            raise ValueError(f"unknown AKF preset {akf!r}; this robot runs "
+                             f"{', '.join(self._filters)}")
         if system != self.spec.name:
             raise ValueError(f"this backend runs system '{self.spec.name}', not '{system}'")
         context = self.spec.normalise_context(context)
@@ -215,7 +229,7 @@ class CommandBackend(RobotBackend):
         values = {n: _plain(params[n]) for n in self.spec.space.names}
         work = Path(tempfile.mkdtemp(prefix=f"{_safe(context)}-seed{int(seed)}-", dir=self._root()))
         try:
-            return self._execute(work, values, int(seed), context)
+            return self._execute(work, values, int(seed), context, self._filters[akf])
         finally:
             if self.keep_outputs is None:
                 shutil.rmtree(work, ignore_errors=True)
@@ -231,7 +245,8 @@ class CommandBackend(RobotBackend):
     # -- one execution ------------------------------------------------------------------------
 
     def _execute(
-        self, work: Path, values: dict[str, int | float], seed: int, context: str
+        self, work: Path, values: dict[str, int | float], seed: int, context: str,
+        akf: AKFConfig,
     ) -> dict[str, float]:
         params_json = work / "params.json"
         params_yaml = work / "params.yaml"
@@ -264,7 +279,7 @@ class CommandBackend(RobotBackend):
             )
         truth = self._truth(work, fields) if self.has_ground_truth else None
         try:
-            return self._score(vel, truth)
+            return self._score(vel, truth, akf)
         except ExecutionFailed as exc:
             raise ExecutionFailed(exc.reason, _tail(log), code=exc.code) from None
 
@@ -290,9 +305,10 @@ class CommandBackend(RobotBackend):
             reason = f"ground truth: {exc.reason}"
             raise ExecutionFailed(reason, tail, code="ground_truth") from None
 
-    def _score(self, vel: VelocityTrack, truth: VelocityTrack | None) -> dict[str, float]:
+    def _score(self, vel: VelocityTrack, truth: VelocityTrack | None,
+               akf: AKFConfig) -> dict[str, float]:
         t0 = float(vel.t[0])
-        dt = self.akf.dt
+        dt = akf.dt
         span = float(_relative(vel.t[-1:], t0)[0])
         clock = np.arange(int(np.floor(span / dt + 1e-9)) + 1) * dt
         if len(clock) < 2:
@@ -303,9 +319,9 @@ class CommandBackend(RobotBackend):
         # Relative times rounded to 1 µs: absolute Unix stamps carry ~0.2 µs of float64
         # rounding, enough to push an observation onto the next filter step.
         obs, mask = observations_on_clock(_relative(vel.t, t0), vel.v, clock)
-        trace = run_akf(obs[None], mask[None], self.akf)
+        trace = run_akf(obs[None], mask[None], akf, innovations=True)
         if truth is None:
-            return compute_metrics(clock, trace).row(0)
+            return compute_metrics(clock, trace, diagnostics=True).row(0)
         tt = _relative(truth.t, t0)
         keep = (tt >= clock[0] - 1e-9) & (tt <= clock[-1] + 1e-9)
         if np.count_nonzero(keep) < 2:
@@ -315,7 +331,8 @@ class CommandBackend(RobotBackend):
                 "both must be on one time base)",
                 code="ground_truth",
             )
-        return compute_metrics(clock, trace, truth.v[None, keep], tt[keep]).row(0)
+        return compute_metrics(clock, trace, truth.v[None, keep], tt[keep],
+                               diagnostics=True).row(0)
 
     def _spawn(self, cmd: _Command, fields: Mapping[str, object], log: Path, what: str) -> None:
         argv = cmd.argv(fields)

@@ -296,11 +296,16 @@ def tune(
     validate: Annotated[int, typer.Option(help="fresh executions to validate the best θ")] = 50,
     acquisition: Annotated[str | None, typer.Option(help="gp-bo: EI, gp_hedge or LCB")] = None,
     json_path: Annotated[Path | None, typer.Option("--json", help="write the result here")] = None,
+    akf: AkfOpt = "default",
+    drop_untrusted: Annotated[bool, typer.Option(
+        help="treat a trial whose trust verdict says APE may mislead as dropped (it cannot "
+        "be best)")] = False,
 ) -> None:
-    """Tune in-process: a campaign of BUDGET trials, then validate the best θ with SSE."""
+    """Tune in-process: a campaign of BUDGET trials, then validate the best θ with SSE.
+    Every trial's consistency diagnostics give it a trust verdict (tuner.trust)."""
     from perception.metrics import METRICS
     from service.report import fmt_positive_ci
-    from tuner import objectives, tuning
+    from tuner import objectives, trust, tuning
     from tuner.campaign import StopRule, warm_thetas
     from tuner.executions import ExecutionPolicy
     from tuner.strategies import make_strategy
@@ -317,7 +322,9 @@ def tune(
             {"policy": "adaptive", "min": min_executions, "max": max_executions}
             if executions_policy == "adaptive" else {"policy": "fixed", "n": executions})
         obj = objectives.parse_objective(objective)
-        sys_ = _system(system, model, context, recordings)
+        sys_ = _system(system, model, context, recordings, akf)
+        if hasattr(sys_, "diagnostics"):
+            sys_.diagnostics = True  # the trust verdict reads them
         objectives.require_ground_truth(obj, sys_.has_ground_truth)
         if recordings is not None:
             # Replayed logs are the same executions again, not fresh ones: no validation.
@@ -345,7 +352,7 @@ def tune(
                     "" if best is None
                     else f"best {obj.value} {best:.4g} {METRICS[obj.value].unit}"),
                 policy=policy, baseline=base_theta, warm_start=warm, stop=stop,
-                **options,
+                drop_untrusted=drop_untrusted, **options,
             )
         best = campaign.best()
         if best is None:
@@ -356,6 +363,9 @@ def tune(
             if base_theta is not None:  # same seed: the same fresh executions as the choice
                 base_check = tuning.validate(sys_, base_theta, validate, seed)
     base = campaign.baseline_record()
+    verdicts = [trust.judge(r.metrics) for r in campaign.records]
+    judged = [v for v in verdicts if v is not None]
+    best_verdict = trust.judge(best.metrics)
     payload = {
         "system": sys_.name, "context": sys_.context, "objective": obj.value,
         "strategy": strategy, "budget": budget, "executions": executions,
@@ -376,9 +386,12 @@ def tune(
         "history": [
             {"trial": i, "theta": r.theta.tolist(), "metrics": dict(r.metrics),
              "dropped": r.dropped, "objective": r.raw(obj), "executions": r.executions,
-             "role": r.role}
-            for i, r in enumerate(campaign.records)
+             "role": r.role, "trust": trust.verdict_dict(v)}
+            for i, (r, v) in enumerate(zip(campaign.records, verdicts, strict=True))
         ],
+        "akf": akf, "drop_untrusted": drop_untrusted,
+        "trust": {"campaign": trust.campaign_verdict(judged),
+                  "best": trust.verdict_dict(best_verdict)},
     }
     if json_path:
         with user_errors():
@@ -391,6 +404,11 @@ def tune(
               f"({'adaptive' if policy.adaptive else 'fixed'})")
     out.print(f"stopped early: {campaign.stopped}" if campaign.stopped
               else f"ran the whole budget of {budget} trials")
+    if best_verdict is not None:
+        out.print(f"trust (best trial): {best_verdict.text}", markup=False)
+        out.print(f"trust (campaign): {payload['trust']['campaign']['text']}", markup=False)
+    else:
+        out.print("trust: no consistency diagnostics for this system (no verdict)")
     if check:
         out.print(f"validation SSE {check.sse_mean:.4g} {METRICS['sse'].unit} (95% CI "
                   f"{fmt_positive_ci(*check.sse_ci95)}, {check.executions} executions)")

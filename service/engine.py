@@ -56,6 +56,10 @@ Campaign options (``CampaignSpec``; stored in ``campaigns.options`` at creation)
   ``Campaign.more_executions`` (``tuner.executions``) and either raises its target, which
   queues it again for the missing indices only (``Store.extend_trial``; seeds follow
   ``job_seed`` as always, a replayed report is a duplicate), or makes it final.
+- ``akf``: the AKF preset (``paper``; absent: ``default``), sent with every job
+  (``Job.akf``) and leased only to agents that list it (``Capabilities.filters``).
+- ``drop_untrusted``: a trial whose trust verdict (``tuner.trust``) says APE may mislead is
+  rebuilt as dropped (``Campaign.drop_untrusted``).
 - ``stop`` (gp-bo only): the EI of each proposal is stored with its trial and handed back to
   the rebuilt campaign, so the rule sees the same evidence as in-process; when it fires the
   campaign completes once its trials in flight are in, with ``stop_reason`` saying why.
@@ -92,7 +96,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
-from perception.metrics import ExecutionMetrics
+from perception.metrics import OPTIONAL_METRIC_NAMES, ExecutionMetrics
 from robot_agent.contract import messages as wire
 from robot_agent.contract.messages import Capabilities, ExecutionResult, JobRequest, ResultAck
 from service.settings import Settings, get_settings
@@ -237,6 +241,19 @@ class CampaignSpec(BaseModel):
         description="stop before the budget once gp-bo's expected improvement stayed below "
         "ei_fraction of the best value for patience proposals: {'ei_fraction': 0.01, "
         "'patience': 5}",
+    )
+    akf: Literal["default", "paper"] = Field(
+        default="default",
+        description="AKF preset the agents filter with (perception.akf.AKF_PRESETS): 'default' "
+        "(this product's) or 'paper' (Eq. 12 as printed, no Q band); the system's filter "
+        "settings (rate, bounds, windows) come from its declaration; only agents that list "
+        "the preset in Capabilities.filters get the jobs",
+    )
+    drop_untrusted: bool = Field(
+        default=False, strict=True,
+        description="treat a trial whose trust verdict is 'APE may mislead here' "
+        "(tuner.trust, from its consistency diagnostics) as dropped: the strategy is told "
+        "the dropped-trial penalty and it cannot be the best",
     )
 
     @field_validator("objective", "strategy", mode="before")
@@ -573,7 +590,10 @@ class Engine:
                 out.append(TrialRecord(np.asarray(t.theta), dict(t.metrics), t.dropped))
                 continue
             m = ExecutionMetrics(*(np.array([[_nan(getattr(e, f)) for e in rows]])
-                                   for f in ("sse", "ape", "sol", "aol", "n_obs")))
+                                   for f in ("sse", "ape", "sol", "aol", "n_obs")),
+                                 extras={k: np.array([[_nan(e.metrics.get(k)) for e in rows]])
+                                         for k in OPTIONAL_METRIC_NAMES
+                                         if all(k in e.metrics for e in rows)})
             out.append(trial_record(np.asarray(t.theta), m))
         return out
 
@@ -599,6 +619,7 @@ class Engine:
                 dim=space.dim,
                 baseline=c.baseline,
                 warm_start=c.options.get("warm_start", ()),
+                drop_untrusted=bool(c.options.get("drop_untrusted", False)),
                 **c.strategy_options,
             )
         return Campaign(
@@ -606,6 +627,7 @@ class Engine:
             records=self._records(c, done), pending=[np.asarray(t.theta) for t in in_flight],
             strategy_options=dict(c.strategy_options), executions=policy,
             baseline=c.baseline, warm_start=c.options.get("warm_start", ()),
+            drop_untrusted=bool(c.options.get("drop_untrusted", False)),
         )
 
     def _ask(
@@ -649,7 +671,8 @@ class Engine:
                     canon.append(ctx)
             contexts[raw] = list(dict.fromkeys(canon))
         return Capabilities(systems=systems, contexts=contexts,
-                            has_ground_truth=capabilities.has_ground_truth)
+                            has_ground_truth=capabilities.has_ground_truth,
+                            filters=list(capabilities.filters))
 
     def agent_seen(self, name: str, capabilities: Capabilities) -> AgentRow:
         """Register or refresh an agent (online, last seen now)."""
@@ -716,6 +739,7 @@ class Engine:
             executions=list(lease.executions),
             seeds=[job_seed(c.seed, t.seq, i) for i in lease.executions],
             objective=c.objective, lease_expires_at=lease.expires_at,
+            akf=c.options.get("akf", wire.DEFAULT_FILTER),
         )
 
     def get_job(self, job_id: str) -> wire.Job:
@@ -826,6 +850,10 @@ class Engine:
                 raise SpecError("executions", f"the policy's {'max' if policy.adaptive else 'n'}"
                                 " must equal executions_per_trial (the most a trial runs)")
         options: dict[str, Any] = {}
+        if spec.akf != wire.DEFAULT_FILTER:
+            options["akf"] = spec.akf
+        if spec.drop_untrusted:
+            options["drop_untrusted"] = True
         if spec.stop is not None:
             try:
                 rule = StopRule.parse(spec.stop)
@@ -889,7 +917,7 @@ class Engine:
         """Campaign, progress and best trial so far (NotFound if unknown)."""
         c = self.store.get_campaign(campaign_id)
         counts = self.store.trial_counts([c.id]).get(c.id, TrialCounts())
-        best = self.store.best_trial(c.id)
+        best = self._best_trial(c)
         view = CampaignView(c, _progress(c, counts), None if best is None else _best(c, best))
         if c.baseline is None:
             return view
@@ -904,6 +932,20 @@ class Engine:
             dim=len(c.baseline), baseline=c.baseline)
         return replace(view, baseline=_best(c, base), improvement=tuner.improvement())
 
+    def _best_trial(self, c: CampaignRow) -> TrialRow | None:
+        """The campaign's best completed trial: the store's query, or with
+        ``drop_untrusted`` the rebuilt campaign's best (a trial whose APE may mislead is
+        dropped, so it cannot be best)."""
+        if not c.options.get("drop_untrusted"):
+            return self.store.best_trial(c.id)
+        done = self.store.list_trials(c.id, states=("completed",), order="completion")
+        tuner = Campaign.from_rows(
+            c.objective, "random", c.seed, c.budget,
+            [(t.theta, t.metrics, t.dropped) for t in done],
+            dim=SYSTEMS.get(c.system).space.dim, drop_untrusted=True)
+        i = tuner.best_index()
+        return None if i is None else done[i]
+
     def list_campaigns(self) -> list[CampaignView]:
         """All tuning campaigns with progress and best trial so far (as ``get_campaign``:
         a list that said "no best" for a campaign whose page shows one would mislead).
@@ -915,7 +957,7 @@ class Engine:
         counts = self.store.trial_counts([c.id for c in campaigns])
         views = []
         for c in campaigns:
-            best = self.store.best_trial(c.id)  # one indexed query per campaign
+            best = self._best_trial(c)  # one indexed query per campaign (without drop rule)
             views.append(CampaignView(c, _progress(c, counts.get(c.id, TrialCounts())),
                                       None if best is None else _best(c, best)))
         return views
@@ -949,7 +991,7 @@ class Engine:
             # Its best θ may still change; a validation is of the final answer.
             raise Conflict(f"campaign {campaign_id} is still {c.status}; validate it when it "
                            "has finished (or cancel it first)")
-        best = self.store.best_trial(campaign_id)
+        best = self._best_trial(c)
         if best is None or _best(c, best) is None:
             raise Conflict(f"campaign {campaign_id} has no completed trial with a valid "
                            f"{c.objective} to validate")

@@ -46,6 +46,7 @@ from scipy import stats
 from perception.metrics import METRICS, ExecutionMetrics
 from perception.params import ParamSpace
 from service.engine import (
+    BestTrial,
     CampaignSpec,
     CampaignView,
     Conflict,
@@ -54,7 +55,7 @@ from service.engine import (
     ValidationView,
 )
 from service.storage import ACTIVE_STATUSES, VALIDATION, CampaignRow, ExecutionRow, TrialRow
-from tuner import analysis, importance, objectives, params_file
+from tuner import analysis, importance, objectives, params_file, trust
 from tuner.registry import SYSTEMS
 from tuner.strategies import STRATEGY_NAMES
 
@@ -942,6 +943,8 @@ def _build_campaign_report(
         "tau.aol": fmt_tau(None if an is None else an.taus["aol"]),
     })
     display.update(_validation_display(validation))
+    trust_out = trust_report(c, completed, best)
+    display.update(trust_out.pop("display"))
     display["updated"] = datetime.now(UTC).strftime("%H:%M:%S")
     display["importance.method"] = IMPORTANCE_METHOD
 
@@ -977,9 +980,13 @@ def _build_campaign_report(
             validation is None or validation.status in ("cancelled", "failed")),
         "cancelled": c.status == "cancelled", "failed": c.status == "failed",
         "has_error": bool(c.error),
+        "has_trust": trust_out["campaign"]["trials"] > 0,
+        "no_trust": bool(completed) and trust_out["campaign"]["trials"] == 0,
+        "trust_doubtful": trust_out["campaign"]["may_mislead"] > 0,
     }
     return json_safe({
         "kind": "campaign",
+        "trust": trust_out,
         "campaign": _campaign_raw(view),
         "best": None if best is None else {
             "trial_id": best.trial_id, "seq": best.seq, "theta": best.theta,
@@ -1003,6 +1010,32 @@ def _build_campaign_report(
         },
         "generated_at": datetime.now(UTC),
     })
+
+
+def trust_report(c: CampaignRow, completed: Sequence[TrialRow],
+                 best: BestTrial | None) -> dict[str, Any]:
+    """The trust verdicts (``tuner.trust``) of a campaign: per completed trial that reported
+    consistency diagnostics, the roll-up over them, the best trial's, and display strings."""
+    judged = {t.seq: v for t in completed if (v := trust.judge(t.metrics)) is not None}
+    roll = trust.campaign_verdict(list(judged.values()))
+    best_v = None if best is None else trust.judge(best.metrics)
+    display = {
+        "trust.campaign": roll["text"] if judged else DASH,
+        "trust.judged": f"{len(judged)} of {len(completed)}",
+        "trust.may_mislead": str(roll["may_mislead"]),
+        "trust.best": DASH if best_v is None else best_v.text,
+        "trust.drop": ("yes: a trial that may mislead counts as dropped"
+                       if c.options.get("drop_untrusted") else "no"),
+        "trust.akf": str(c.options.get("akf", "default")),
+    }
+    return {
+        "campaign": roll,
+        "best": trust.verdict_dict(best_v),
+        "trials": {str(seq): trust.verdict_dict(v) for seq, v in judged.items()},
+        "drop_untrusted": bool(c.options.get("drop_untrusted", False)),
+        "akf": c.options.get("akf", "default"),
+        "display": display,
+    }
 
 
 def _campaign_raw(view: CampaignView) -> dict[str, Any]:
@@ -1115,7 +1148,7 @@ def compare_report(
         "has_any_validation": va is not None or vb is not None,
         "verdict_pending": v.outcome == "pending", "has_verdict": v.outcome != "pending",
     })
-    raw = ("campaign", "best", "params", "tau", "validation")
+    raw = ("campaign", "best", "params", "tau", "validation", "trust")
     return json_safe({
         "kind": "compare",
         "margin": margin,
@@ -1365,7 +1398,8 @@ def trials_table(c: CampaignRow, trials: Sequence[TrialRow],
                 for f in METRIC_COLUMNS]
     columns += [{"key": "n_obs", "label": "observations per execution", "num": True},
                 {"key": "executions", "label": "executions", "num": True},
-                {"key": "note", "label": "dropped because", "num": False}]
+                {"key": "note", "label": "dropped because", "num": False},
+                {"key": "trust", "label": "trust verdict", "num": False}]
     rows = []
     for t in sorted(trials, key=lambda t: t.seq):
         status = trial_status(t)
@@ -1374,8 +1408,18 @@ def trials_table(c: CampaignRow, trials: Sequence[TrialRow],
             *(_short(_finite(t.metrics.get(f))) for f in METRIC_COLUMNS),
             _short(_finite(t.metrics.get("n_obs"))),
             t.executions_recorded, DROP_REASON if status == "dropped" else "",
+            _trust_cell(t),
         ])
     return {"columns": columns, "rows": rows, "executions_per_trial": c.executions_per_trial}
+
+
+def _trust_cell(t: TrialRow) -> str:
+    """A trial's verdict in a table cell: "sound", "may mislead: <codes>" or "" (no
+    diagnostics, or not completed)."""
+    v = trust.judge(t.metrics) if t.state == "completed" else None
+    if v is None:
+        return ""
+    return "sound" if v.sound else "may mislead: " + ", ".join(v.codes)
 
 
 def trial_report(engine: Engine, campaign_id: int, trial_id: int) -> dict[str, Any]:

@@ -16,6 +16,9 @@ Options beyond the budget (all off by default, and then the campaign behaves as 
 - ``baseline``: θ of the robot's current parameters. It is asked first, and its record
   (``role="baseline"``) is the reference the report compares the choice with; it is told to
   the strategy like any trial but not counted against the budget.
+- ``drop_untrusted``: a trial whose consistency diagnostics say APE may mislead
+  (``tuner.trust.verdict``) counts as dropped (Sec. IV-D's penalty, never the best). A trial
+  without diagnostics is judged sound.
 - ``warm_start``: θ chosen by earlier campaigns of the same system (:func:`warm_thetas`).
   They are asked right after the baseline, as the start of the initial design (the strategy's
   own space-filling design fills the rest); they are this campaign's trials, run here, while
@@ -34,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from tuner import objectives, strategies
+from tuner import objectives, strategies, trust
 from tuner.executions import ExecutionPolicy
 
 ROLES: tuple[str, ...] = ("trial", "baseline")
@@ -120,6 +123,9 @@ class Campaign:
     #: EI / |best| of each θ the last ``ask`` returned (None: not a model proposal, or no
     #: stop rule), for a service to store with the trial and hand back as ``ei_trace``
     last_ei: list[float | None] = field(default_factory=list)
+    #: treat a trial whose trust verdict (``tuner.trust.verdict`` of its diagnostics) says
+    #: APE may mislead as dropped: penalised for the strategy, never the best
+    drop_untrusted: bool = False
 
     def __post_init__(self) -> None:
         self._objective = objectives.parse_objective(self.objective)
@@ -133,6 +139,7 @@ class Campaign:
         if self.baseline is not None:
             self.baseline = _unit_theta("baseline", self.baseline, self.dim)
         self.warm_start = [_unit_theta("warm_start θ", t, self.dim) for t in self.warm_start]
+        self.records = [self._judged(r) for r in self.records]
         if self.baseline is not None and self.baseline_record() is None:
             # Rows rebuilt from storage carry no role: the first record at the baseline θ is it.
             for i, r in enumerate(self.records):
@@ -299,8 +306,15 @@ class Campaign:
         if (self.baseline is not None and np.array_equal(theta, self.baseline)
                 and self.baseline_record() is None):
             role = "baseline"
-        self.records.append(TrialRecord(theta, dict(record.metrics), bool(record.dropped),
-                                        int(record.executions), dict(record.variance), role))
+        self.records.append(self._judged(TrialRecord(
+            theta, dict(record.metrics), bool(record.dropped), int(record.executions),
+            dict(record.variance), role)))
+
+    def _judged(self, record: TrialRecord) -> TrialRecord:
+        """``record``, dropped when ``drop_untrusted`` and its APE may mislead."""
+        if not self.drop_untrusted or record.dropped or trust.verdict(record.metrics).sound:
+            return record
+        return dataclasses.replace(record, dropped=True)
 
     def discard(self, theta: Sequence[float] | np.ndarray) -> None:
         """Forget a pending θ that will not be run (it returns to the budget)."""
@@ -350,6 +364,7 @@ class Campaign:
         dim: int,
         baseline: Sequence[float] | np.ndarray | None = None,
         warm_start: Sequence[Sequence[float] | np.ndarray] = (),
+        drop_untrusted: bool = False,
         **strategy_options: Any,
     ) -> Campaign:
         """Rebuild from stored rows ``(theta, metrics, dropped)`` in completion order; ``dim``
@@ -366,6 +381,7 @@ class Campaign:
             records=[TrialRecord(np.asarray(t, dtype=float), dict(m), bool(d)) for t, m, d in rows],
             pending=[np.asarray(p, dtype=float) for p in pending],
             strategy_options=dict(strategy_options),
+            drop_untrusted=drop_untrusted,
         )
 
 

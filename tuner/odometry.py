@@ -41,6 +41,8 @@ class OdometrySystem(System):
     #: the recordings' context (default: the backend's simulated one); a logged context
     #: (``warehouse``) has no simulator, so it can only be replayed
     context: str | None = None  # type: ignore[assignment]
+    #: also compute the consistency diagnostics (``perception.diagnostics``) of every run
+    diagnostics: bool = False
 
     def __post_init__(self) -> None:
         self.name = self.backend.kind
@@ -84,7 +86,8 @@ class OdometrySystem(System):
         start = score_start(self.score_from, self.profile)
         for k, row in enumerate(rows):
             params = self.space.from_values(row)
-            parts.append(evaluate_recordings(self.backend, recs, params, self.akf, start=start))
+            parts.append(evaluate_recordings(self.backend, recs, params, self.akf, start=start,
+                                             diagnostics=self.diagnostics))
             if progress is not None:
                 progress((k + 1) * executions, len(rows) * executions)
         return ExecutionMetrics.stack(parts).reshape(len(rows), executions)

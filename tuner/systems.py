@@ -72,6 +72,8 @@ class SimSystem(System):
     #: score from this time (s). 0: the whole execution as recorded (Sec. IV-D: recording
     #: starts before the standing second); None: from the end of the standing second
     score_from: float | None = 0.0
+    #: also compute the consistency diagnostics (``perception.diagnostics``) of every run
+    diagnostics: bool = False
 
     name = "sim"
     space = SIM_SPACE
@@ -126,8 +128,9 @@ class SimSystem(System):
         start_s = score_start(self.score_from, self.robot.profile)
         for start in range(0, len(flat), step):
             data = simulate(start, min(start + step, len(flat)))
-            trace = run_akf(data.obs, data.mask, self.akf)
-            parts.append(compute_metrics(data.t, trace, data.truth, start=start_s))
+            trace = run_akf(data.obs, data.mask, self.akf, innovations=self.diagnostics)
+            parts.append(compute_metrics(data.t, trace, data.truth, start=start_s,
+                                         diagnostics=self.diagnostics))
             if progress is not None:
                 progress(min(start + step, len(flat)), len(flat))
         return ExecutionMetrics.stack(parts).reshape(len(thetas), executions)

@@ -93,6 +93,31 @@ def verdict(diag: Mapping[str, float], rule: TrustRule | None = None) -> Verdict
     return Verdict(sound=not reasons, reasons=tuple(reasons), codes=tuple(codes))
 
 
+#: The diagnostics a verdict reads; a trial with none of them reported is not judged.
+JUDGED_BY: tuple[str, ...] = ("nis_ratio", "gap_ape_share", "rho1")
+
+
+def judge(metrics: Mapping[str, float | None], rule: TrustRule | None = None) -> Verdict | None:
+    """The verdict of a trial from its metric map (core metrics and diagnostics, as stored),
+    or None when it carries no diagnostics (an agent that does not compute them)."""
+    def known(v: object) -> bool:
+        try:
+            return v is not None and float(v) == float(v)  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            return False
+
+    if not any(known(metrics.get(k)) for k in JUDGED_BY):
+        return None
+    return verdict({k: v for k, v in metrics.items() if v is not None}, rule)
+
+
+def verdict_dict(v: Verdict | None) -> dict[str, object] | None:
+    """A verdict as JSON (REST, pages): ``sound``, ``text``, ``codes``, ``reasons``."""
+    if v is None:
+        return None
+    return {"sound": v.sound, "text": v.text, "codes": list(v.codes), "reasons": list(v.reasons)}
+
+
 def campaign_verdict(verdicts: Sequence[Verdict]) -> dict[str, object]:
     """Roll-up of a campaign's trial verdicts: counts, the share that may mislead, the
     commonest reason, and a one-line summary."""

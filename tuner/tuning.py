@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from perception.metrics import ExecutionMetrics, aggregate
+from perception.metrics import ExecutionMetrics, aggregate, aggregate_optional
 from perception.params import ParamSpace
 from tuner import objectives
 from tuner.campaign import Campaign, StopRule, TrialRecord
@@ -43,12 +43,17 @@ class Validation:
 
 
 def trial_record(theta: np.ndarray, metrics_kn: ExecutionMetrics) -> TrialRecord:
-    """A :class:`TrialRecord` from one trial's metrics shaped (1, N): means, the count N and
-    the per-execution sample variance of each metric (raw units; NaN-free metrics only)."""
+    """A :class:`TrialRecord` from one trial's metrics shaped (1, N): means (with the pooled
+    consistency diagnostics when computed), the count N and the per-execution sample
+    variance of each core metric (raw units; NaN-free metrics only)."""
     tm = aggregate(metrics_kn)
     fields = ("sse", "ape", "sol", "aol", "n_obs")
     means = {f: float(getattr(tm, f)[0]) for f in fields}
     n = int(tm.executions)
+    if metrics_kn.extras:  # the consistency diagnostics, pooled as the service pools them
+        extras = {k: np.ravel(v) for k, v in metrics_kn.extras.items()}
+        means.update(aggregate_optional(
+            [{k: float(v[i]) for k, v in extras.items()} for i in range(n)]))
     variance: dict[str, float] = {}
     if n >= 2:
         for f in fields:
@@ -77,6 +82,7 @@ def run_campaign(
     baseline: Sequence[float] | np.ndarray | None = None,
     warm_start: Sequence[Sequence[float] | np.ndarray] = (),
     stop: StopRule | Mapping[str, Any] | None = None,
+    drop_untrusted: bool = False,
     **strategy_options: object,
 ) -> Campaign:
     """Run ``budget`` trials of ``executions`` executions each; ``batch`` θ per ask.
@@ -84,8 +90,8 @@ def run_campaign(
     A batch is run in one ``system.run`` call (vectorised for the simulator); a batch asked
     before earlier results are told is what a service with ``batch`` robots would see.
     ``policy`` (``tuner.executions``; None: ``executions`` each), ``baseline`` (θ),
-    ``warm_start`` (θ list, see ``tuner.campaign.warm_thetas``) and ``stop`` are the
-    campaign's options (``tuner.campaign``).
+    ``warm_start`` (θ list, see ``tuner.campaign.warm_thetas``), ``stop`` and
+    ``drop_untrusted`` are the campaign's options (``tuner.campaign``).
     """
     obj = objectives.parse_objective(objective)
     objectives.require_ground_truth(obj, system.has_ground_truth)
@@ -96,6 +102,7 @@ def run_campaign(
         strategy_options=dict(strategy_options),
         executions=policy if policy is not None else executions,
         baseline=baseline, warm_start=list(warm_start), stop=stop,
+        drop_untrusted=drop_untrusted,
     )
     rng = np.random.default_rng(np.random.SeedSequence([seed, 1]))
 

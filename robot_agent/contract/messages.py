@@ -52,6 +52,7 @@ from pydantic import (
     StrictInt,
     StringConstraints,
     ValidationError,
+    create_model,
     field_validator,
     model_validator,
 )
@@ -154,6 +155,10 @@ AGENTS_ALL = KEYS.agents_all
 #: In ``Capabilities.contexts``, "every context of this system".
 WILDCARD = "*"
 
+#: The AKF preset of a job that names none, and the only one an agent that predates
+#: ``Capabilities.filters`` runs.
+DEFAULT_FILTER = "default"
+
 #: Messages larger than this are refused before parsing (a job or a result is < 4 KiB).
 MAX_MESSAGE_BYTES = 1 << 20
 
@@ -228,6 +233,9 @@ class Capabilities(BaseModel):
     Every system needs at least one entry.
     ``has_ground_truth``: whether the robot measures ground truth (motion capture), i.e. whether
     the ``sse`` it reports is meaningful.
+    ``filters`` (optional, default ``["default"]``): the named AKF presets
+    (``perception.akf.AKF_PRESETS``: ``default``, ``paper``) the robot can filter with; a job's
+    ``akf`` is always one of them. An agent that predates the field runs the default filter only.
     """
 
     model_config = ConfigDict(extra="ignore", frozen=True)
@@ -235,6 +243,8 @@ class Capabilities(BaseModel):
     systems: list[Name] = Field(min_length=1, max_length=32)
     contexts: dict[Name, Annotated[list[Name], Field(max_length=64)]] = Field(max_length=32)
     has_ground_truth: StrictBool = False
+    filters: list[Name] = Field(default_factory=lambda: [DEFAULT_FILTER], min_length=1,
+                                max_length=16)
 
     @model_validator(mode="after")
     def _contexts_cover_systems(self) -> Capabilities:
@@ -246,10 +256,14 @@ class Capabilities(BaseModel):
             raise ValueError(f"contexts names systems not in systems: {', '.join(extra)}")
         return self
 
-    def can_run(self, system: str, context: str, needs_ground_truth: bool = False) -> bool:
+    def can_run(self, system: str, context: str, needs_ground_truth: bool = False,
+                akf: str = "default") -> bool:
         """The one rule of who may run what: ``system`` is advertised, ``context`` is listed
-        for it (``"*"``: any context), and a job whose objective ``needs_ground_truth`` (an
-        ``sse`` campaign or a validation) goes only to a robot that has it."""
+        for it (``"*"``: any context), a job whose objective ``needs_ground_truth`` (an
+        ``sse`` campaign or a validation) goes only to a robot that has it, and a campaign's
+        filter preset ``akf`` only to a robot that lists it in ``filters``."""
+        if akf not in self.filters:
+            return False
         # Case-insensitive: the server spells contexts canonically ('DN', 'carpet') whatever
         # spelling the agent advertised.
         contexts = {c.casefold() for c in self.contexts.get(system, [])}
@@ -291,6 +305,9 @@ class Job(BaseModel):
     seeds: list[Annotated[Int, Field(ge=0, lt=2**63)]]
     objective: Name
     lease_expires_at: AwareDatetime
+    #: the campaign's AKF preset (``perception.akf.AKF_PRESETS``); the system's filter
+    #: settings (rate, bounds, windows) are the robot's, the preset picks the adaptation rules
+    akf: Name = DEFAULT_FILTER
 
     _iso = field_validator("lease_expires_at", mode="before")(_iso_string)
 
@@ -341,6 +358,18 @@ METRIC_DOMAINS: dict[str, str] = {
 }
 
 
+def _optional_domain(name: str) -> str:
+    spec = METRICS[name]
+    lo = "-1e12" if spec.minimum is None else f"{spec.minimum:g}"
+    hi = "1e12" if spec.maximum is None else f"{spec.maximum:g}"
+    kind = "an integer" if spec.integer else "a finite number"
+    return f"optional: null/omitted or {kind} in [{lo}, {hi}], {spec.unit}"
+
+
+METRIC_DOMAINS.update({name: _optional_domain(name)
+                       for name, spec in METRICS.items() if not spec.core})
+
+
 def _domain(message: str) -> PydanticCustomError:
     """A value of the right type outside its domain: decoded as ``invalid``, not ``malformed``."""
     return PydanticCustomError("domain", message)
@@ -353,7 +382,24 @@ def _finite_or_none(v: Any) -> Any:
     return v
 
 
-class Metrics(BaseModel):
+def _optional_metric_fields() -> dict[str, Any]:
+    """One optional field per optional metric of the registry (``core=False``: the consistency
+    diagnostics): a JSON integer for a counting metric, else a number; null or omitted when
+    not computed."""
+    return {name: (Int | None if spec.integer else Number | None, None)
+            for name, spec in METRICS.items() if not spec.core}
+
+
+#: The optional metrics the wire carries (the registry's ``core=False`` entries at import).
+OPTIONAL_METRICS: tuple[str, ...] = tuple(_optional_metric_fields())
+
+_OptionalMetrics = create_model(  # type: ignore[call-overload]
+    "_OptionalMetrics", __config__=ConfigDict(extra="ignore", frozen=True),
+    **_optional_metric_fields(),
+)
+
+
+class Metrics(_OptionalMetrics):  # type: ignore[misc,valid-type]
     """Metrics of one execution (``perception.metrics``), each within :data:`METRIC_DOMAINS`.
 
     ``sse`` (m/s)² + (rad/s)²: time-averaged squared error against ground truth (None without
@@ -363,6 +409,10 @@ class Metrics(BaseModel):
     received. Types are strict (no ``"0.01"``, no ``true`` or ``2.0`` for ``n_obs``); values
     outside their domain raise a ``domain`` error (decoded as ``invalid``). Backends hand over
     numpy values through :meth:`from_values`.
+
+    The optional fields :data:`OPTIONAL_METRICS` (consistency diagnostics, e.g. ``nis_ratio``,
+    ``ljung_box_p``, ``gap_ape_share``) are each null/omitted or a finite number within the
+    registry's domain (``perception.metrics.METRICS``; a p-value or share in [0, 1], NIS ≥ 0).
     """
 
     model_config = ConfigDict(extra="ignore", frozen=True)
@@ -373,7 +423,7 @@ class Metrics(BaseModel):
     aol: Number | None = None
     n_obs: Int
 
-    @field_validator("sse", "ape", "sol", "aol", mode="before")
+    @field_validator("sse", "ape", "sol", "aol", *OPTIONAL_METRICS, mode="before")
     @classmethod
     def _nan_to_none(cls, v: Any) -> Any:
         return _finite_or_none(v)
@@ -398,7 +448,7 @@ class Metrics(BaseModel):
     def _domains(self) -> Metrics:
         # Bounds from the metrics registry (one source for every layer), then the magnitude
         # cap that keeps a campaign's sums finite.
-        for name in ("sse", "ape", "sol", "n_obs"):
+        for name in ("sse", "ape", "sol", "n_obs", *OPTIONAL_METRICS):
             v = getattr(self, name)
             if v is None:
                 continue
@@ -434,11 +484,22 @@ class Metrics(BaseModel):
         if n is not None and not isinstance(n, (bool, str)) and float(n).is_integer():
             n = int(n)
         out["n_obs"] = n
-        return cls.model_validate(out)
+        for key in OPTIONAL_METRICS:
+            v = values.get(key)
+            if v is None or isinstance(v, (bool, str)):
+                out[key] = v
+            elif METRICS[key].integer and float(v).is_integer():
+                out[key] = int(v)
+            else:
+                out[key] = _finite_or_none(float(v))
+        return cls.model_validate({k: v for k, v in out.items() if v is not None})
 
     def as_floats(self) -> dict[str, float]:
-        """Plain floats for the tuner and storage: null becomes NaN."""
-        return {k: (float("nan") if v is None else float(v)) for k, v in self.model_dump().items()}
+        """Plain floats for the tuner and storage: null becomes NaN; an optional metric is
+        left out when it was not sent (or null)."""
+        return {k: (float("nan") if v is None else float(v))
+                for k, v in self.model_dump().items()
+                if v is not None or k not in OPTIONAL_METRICS}
 
 
 class ExecutionResult(_Message):

@@ -17,8 +17,14 @@ from sqlalchemy import bindparam, case, func, insert, select, update
 from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import Session
 
-from perception.metrics import METRIC_NAMES, METRICS, ExecutionMetrics, aggregate
-from robot_agent.contract.messages import Capabilities
+from perception.metrics import (
+    METRIC_NAMES,
+    METRICS,
+    ExecutionMetrics,
+    aggregate,
+    aggregate_optional,
+)
+from robot_agent.contract.messages import DEFAULT_FILTER, Capabilities
 from service.storage.base import Store
 from service.storage.records import (
     ACTIVE_STATUSES,
@@ -66,7 +72,8 @@ _EXECUTIONS = ExecutionModel.__table__
 _LEASES = LeaseModel.__table__
 
 _RUNNING = select(
-    CampaignModel.id, CampaignModel.system, CampaignModel.context, CampaignModel.objective
+    CampaignModel.id, CampaignModel.system, CampaignModel.context, CampaignModel.objective,
+    CampaignModel.options,
 ).where(CampaignModel.status == "running")
 
 _N_RECORDED = (
@@ -219,6 +226,7 @@ def _agent_row(m: AgentModel) -> AgentRow:
     caps = Capabilities.model_construct(
         systems=list(data.get("systems", [])), contexts=dict(data.get("contexts", {})),
         has_ground_truth=bool(m.has_ground_truth),
+        filters=list(data.get("filters", [DEFAULT_FILTER])),
     )
     return AgentRow(name=m.name, capabilities=caps, online=bool(m.online),
                     first_seen=m.first_seen, last_seen=m.last_seen)
@@ -261,8 +269,9 @@ def trial_means(
 
     Uses ``perception.metrics.aggregate`` so the service scores a trial exactly as a study
     does: plain means (an undefined metric in any execution makes its mean undefined), AOL
-    undefined and the trial dropped when any execution had no observation. A registered
-    optional metric gets the plain mean when every execution reported a finite value.
+    undefined and the trial dropped when any execution had no observation. The registered
+    optional metrics (consistency diagnostics) are pooled by
+    ``perception.metrics.aggregate_optional``, as a study pools them.
     """
     reported = [dict(e.metrics or {}) for e in executions]
     arrays = {
@@ -271,12 +280,7 @@ def trial_means(
     }
     agg = aggregate(ExecutionMetrics(**arrays))
     means = {name: _finite_or_none(getattr(agg, name)[0]) for name in METRIC_NAMES}
-    for name, spec in METRICS.items():
-        if spec.core:
-            continue
-        vals = [_finite_or_none(r.get(name)) for r in reported]
-        if vals and all(v is not None for v in vals):
-            means[name] = float(np.mean(vals))
+    means.update(aggregate_optional(reported))
     return means, bool(agg.dropped[0])
 
 
@@ -764,7 +768,8 @@ class SqlStore(Store):
                     s.add(m)
                 m.capabilities = {"systems": list(capabilities.systems),
                                   "contexts": {k: list(v) for k, v in
-                                               capabilities.contexts.items()}}
+                                               capabilities.contexts.items()},
+                                  "filters": list(capabilities.filters)}
                 m.has_ground_truth = bool(capabilities.has_ground_truth)
                 m.online = True
                 m.last_seen = now
@@ -822,8 +827,9 @@ class SqlStore(Store):
                 # (Capabilities.can_run), applied to the few running campaigns; the trial is
                 # then picked in SQL among theirs.
                 eligible = [
-                    cid for cid, system, context, objective in s.execute(_RUNNING)
-                    if capabilities.can_run(system, context, _needs_ground_truth(objective))
+                    cid for cid, system, context, objective, options in s.execute(_RUNNING)
+                    if capabilities.can_run(system, context, _needs_ground_truth(objective),
+                                            akf=(options or {}).get("akf", DEFAULT_FILTER))
                 ]
                 if not eligible:
                     return None

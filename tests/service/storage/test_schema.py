@@ -72,7 +72,7 @@ def test_a_new_metric_needs_no_schema_change(db_url: str) -> None:
     """Optional registered metrics are stored in the same map and averaged per trial."""
     from perception.metrics import METRICS, MetricSpec
 
-    METRICS["nis_ratio"] = MetricSpec("nis_ratio", "NIS/m", "", "minimize", "test metric",
+    METRICS["test_extra"] = MetricSpec("test_extra", "test", "", "minimize", "test metric",
                                       minimum=0.0, core=False)
     store = SqlStore(db_url)
     try:
@@ -84,12 +84,12 @@ def test_a_new_metric_needs_no_schema_change(db_url: str) -> None:
         (t,) = store.add_trials(cid, [([0.0] * 6, {})], now=NOW)
         lease = store.take_lease("a", ANY_SIM, now=NOW)
         base = {"sse": 0.1, "ape": 0.2, "sol": 3.0, "aol": 0.5, "n_obs": 6}
-        store.record_execution(lease.job_id, t.id, 0, {**base, "nis_ratio": 1.0, "bogus": 5},
+        store.record_execution(lease.job_id, t.id, 0, {**base, "test_extra": 1.0, "bogus": 5},
                                "a", now=NOW)
-        store.record_execution(lease.job_id, t.id, 1, {**base, "nis_ratio": 3.0}, "a", now=NOW)
+        store.record_execution(lease.job_id, t.id, 1, {**base, "test_extra": 3.0}, "a", now=NOW)
         rows = store.list_executions(t.id)
-        assert rows[0].metrics["nis_ratio"] == 1.0 and "bogus" not in rows[0].metrics
-        assert store.get_trial(t.id).metrics["nis_ratio"] == pytest.approx(2.0)
+        assert rows[0].metrics["test_extra"] == 1.0 and "bogus" not in rows[0].metrics
+        assert store.get_trial(t.id).metrics["test_extra"] == pytest.approx(2.0)
     finally:
-        METRICS.pop("nis_ratio")
+        METRICS.pop("test_extra")
         store.close()
