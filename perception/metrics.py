@@ -278,15 +278,17 @@ def aggregate_optional(executions: Sequence[Mapping[str, float | None]]) -> dict
 
     The consistency diagnostics are pooled as :func:`perception.diagnostics.
     aggregate_diagnostics` does (NIS over every update, p-values by Fisher's method, the
-    longest gap the maximum) when every execution reported them; any other optional metric is
-    the plain mean when every execution reported a finite value. Undefined results are left
-    out.
+    longest gap the maximum) when every execution reported the whole set; any other optional
+    metric (or a diagnostic of an agent that reports only some of them) is the plain mean
+    when every execution reported a finite value. Undefined results are left out.
     """
     def num(v: object) -> float:
         return float("nan") if v is None else float(v)  # type: ignore[arg-type]
 
     out: dict[str, float] = {}
-    if executions and all(all(k in r for k in DIAGNOSTIC_NAMES) for r in executions):
+    pooled_set = bool(executions) and all(all(k in r for k in DIAGNOSTIC_NAMES)
+                                          for r in executions)
+    if pooled_set:
         rows = [{k: num(r[k]) for k in DIAGNOSTIC_NAMES} for r in executions]
         # m (the observation's dimension) as the executions computed it: NIS / (NIS / m)
         dims = [r["nis_mean"] / r["nis_ratio"] for r in rows
@@ -294,7 +296,7 @@ def aggregate_optional(executions: Sequence[Mapping[str, float | None]]) -> dict
         pooled = aggregate_diagnostics(rows, m=round(dims[0]) if dims else 3)
         out.update({k: v for k, v in pooled.items() if np.isfinite(v)})
     for name, spec in METRICS.items():
-        if spec.core or name in DIAGNOSTIC_NAMES:
+        if spec.core or (pooled_set and name in DIAGNOSTIC_NAMES):
             continue
         vals = [num(r.get(name)) for r in executions]
         if vals and all(np.isfinite(vals)):

@@ -54,6 +54,7 @@ from pydantic import (
     ValidationError,
     create_model,
     field_validator,
+    model_serializer,
     model_validator,
 )
 from pydantic_core import PydanticCustomError
@@ -470,6 +471,13 @@ class Metrics(_OptionalMetrics):  # type: ignore[misc,valid-type]
                     f"(relative tolerance {AOL_TOLERANCE:g})"
                 )
         return self
+
+    @model_serializer(mode="wrap")
+    def _omit_unset_optional(self, handler: Any) -> dict[str, Any]:
+        # An optional metric not computed is omitted (not null): a message from a backend
+        # without diagnostics is byte for byte what it was before they existed.
+        return {k: v for k, v in handler(self).items()
+                if v is not None or k not in OPTIONAL_METRICS}
 
     @classmethod
     def from_values(cls, values: Mapping[str, Any]) -> Metrics:

@@ -22,6 +22,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from perception.metrics import OPTIONAL_METRIC_NAMES
 from perception.params import SIM_SPACE
 from robot_agent.agent import Agent, AgentError, AgentOptions
 from robot_agent.backends import RobotBackend, SystemBackend, TrivialBackend
@@ -428,7 +429,9 @@ def test_system_backend_is_deterministic_and_can_hide_ground_truth() -> None:
     assert a == b and a != c
     # The job's physical params are what runs; θ is informational and never mapped again.
     assert backend.run_execution(params, [0.0] * 6, 7, system="sim", context="DN") == a
-    assert set(a) == {"sse", "ape", "sol", "aol", "n_obs"} and a["n_obs"] > 0
+    # the core metrics and the consistency diagnostics of the same filter run
+    assert set(a) == {"sse", "ape", "sol", "aol", "n_obs", *OPTIONAL_METRIC_NAMES}
+    assert a["n_obs"] > 0
     blind = SystemBackend("sim", "DN", ground_truth=False)
     assert not blind.capabilities().has_ground_truth
     d = blind.run_execution(params, theta, 7, system="sim", context="DN")

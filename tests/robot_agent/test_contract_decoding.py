@@ -341,3 +341,69 @@ def test_fuzz_near_valid_messages(data: bytes) -> None:
 @given(st.lists(st.sampled_from(list('[]{}",:1ea\\ ') + ["NaN", "true", "\\ud800"]), max_size=200))
 def test_fuzz_json_like_noise(tokens: list[str]) -> None:
     _only_protocol_errors("".join(tokens))
+
+
+# -- the optional consistency diagnostics ---------------------------------------------------
+
+
+def test_diagnostics_travel_as_optional_metrics() -> None:
+    diag = {"nis_ratio": 1.1, "nis_p": 0.3, "rho1": -0.2, "ljung_box_p": 1.0,
+            "gap_ape_share": 0.0, "longest_gap_s": 0.05, "n_innovations": 30}
+    msg = wire.decode_execution_result(json.dumps(_result_obj(**diag)))
+    floats = msg.metrics.as_floats()
+    assert {k: floats[k] for k in diag} == pytest.approx(diag)
+    # null or omitted: not computed, left out of the stored map and of the encoding
+    msg = wire.decode_execution_result(json.dumps(_result_obj(nis_ratio=None)))
+    assert "nis_ratio" not in msg.metrics.as_floats()
+    assert "nis_ratio" not in json.loads(wire.encode(msg))["metrics"]
+    # a registered name the server does not know yet is ignored, as any unknown field
+    assert "nis_ratio_v2" not in wire.decode_execution_result(
+        json.dumps(_result_obj(nis_ratio_v2=3.0))).metrics.as_floats()
+
+
+@pytest.mark.parametrize(
+    ("metrics", "fragment"),
+    [
+        ({"nis_ratio": -0.5}, "nis_ratio must be >= 0"),
+        ({"nis_mean": -1e-9}, "nis_mean must be >= 0"),
+        ({"nis_p": 1.5}, "nis_p must be <= 1"),
+        ({"ljung_box_p": -0.1}, "ljung_box_p must be >= 0"),
+        ({"rho1": 1.01}, "rho1 must be <= 1"),
+        ({"rho_max": -0.2}, "rho_max must be >= 0"),
+        ({"gap_ape_share": 2.0}, "gap_ape_share must be <= 1"),
+        ({"silent_ape_share": -1.0}, "silent_ape_share must be >= 0"),
+        ({"longest_gap_s": -3.0}, "longest_gap_s must be >= 0"),
+        ({"n_innovations": -1}, "n_innovations must be >= 0"),
+        ({"variance_ratio": 1e13}, "within"),
+    ],
+)
+def test_diagnostics_outside_their_domain_are_invalid(metrics: dict, fragment: str) -> None:
+    _refused(json.dumps(_result_obj(**metrics)), "invalid", fragment)
+
+
+@pytest.mark.parametrize("value", ["0.5", True, [0.5], {"v": 1}])
+def test_diagnostics_must_be_json_numbers(value: Any) -> None:
+    _refused(json.dumps(_result_obj(nis_p=value)), "malformed", "nis_p")
+
+
+@pytest.mark.parametrize("literal", ["NaN", "Infinity", "-Infinity", "1e400"])
+def test_non_finite_diagnostics_are_malformed(literal: str) -> None:
+    text = json.dumps(_result_obj(nis_ratio=0.123456)).replace("0.123456", literal)
+    assert literal in text
+    _refused(text, "malformed", "JSON" if literal != "1e400" else "overflows")
+
+
+def test_a_counting_diagnostic_takes_an_integer_only() -> None:
+    _refused(json.dumps(_result_obj(n_innovations=2.5)), "malformed", "n_innovations")
+    _refused(json.dumps(_result_obj(n_innovations=2.0)), "malformed", "n_innovations")
+
+
+def test_job_preset_and_capability_filters_are_checked() -> None:
+    caps = wire.Capabilities(systems=["sim"], contexts={"sim": ["*"]})
+    assert caps.filters == ["default"] and not caps.can_run("sim", "DN", akf="paper")
+    both = wire.Capabilities(systems=["sim"], contexts={"sim": ["*"]},
+                             filters=["default", "paper"])
+    assert both.can_run("sim", "DN", akf="paper") and both.can_run("sim", "DN")
+    for bad in ([], ["has space"], "paper", [1]):
+        with pytest.raises(ValueError):
+            wire.Capabilities(systems=["sim"], contexts={"sim": ["*"]}, filters=bad)
