@@ -356,7 +356,10 @@ def tune(
             )
         best = campaign.best()
         if best is None:
-            raise ValueError("every trial was dropped: no parameters to recommend")
+            raise ValueError(
+                "every trial was dropped (an execution without observations"
+                + (", or the trust verdict says APE may mislead" if drop_untrusted else "")
+                + "): no parameters to recommend")
         check = base_check = None
         if validate and sys_.has_ground_truth:
             check = tuning.validate(sys_, best.theta, validate, seed)

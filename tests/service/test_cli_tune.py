@@ -214,3 +214,52 @@ def test_bad_stop_rules_give_a_one_line_error(args: list[str], message: str) -> 
                    *args)
     assert result.exit_code == 2, result.output
     assert result.output.startswith("error:") and message in result.output
+
+
+def test_tune_prints_the_trust_verdict_and_takes_the_preset_and_drop_rule(tmp_path: Path) -> None:
+    """DNR+C's cut-outs make some trials' APE mostly the motion model's guess: the verdict
+    says so, per trial in the JSON and for the campaign on the console; with
+    --drop-untrusted none of those trials is the best; --akf paper changes the filter."""
+    from tuner import trust
+
+    runs = {}
+    for name, extra in (("plain", []), ("drop", ["--drop-untrusted"]),
+                        ("paper", ["--akf", "paper"])):
+        out = tmp_path / f"{name}.json"
+        result = _tune("--model", "DNRC", "--strategy", "random", "--budget", "6",
+                       "--executions", "2", "--seed", "1", "--validate", "0",
+                       "--json", str(out), *extra)
+        assert result.exit_code == 0, result.output
+        assert "trust (best trial): APE" in result.output
+        assert "trust (campaign): APE" in result.output
+        runs[name] = json.loads(out.read_text())
+    plain, drop, paper = runs["plain"], runs["drop"], runs["paper"]
+    verdicts = [h["trust"] for h in plain["history"]]
+    assert all(v is not None for v in verdicts)
+    assert 0 < sum(not v["sound"] for v in verdicts) < len(verdicts)  # seed 1: both kinds
+    assert plain["trust"]["campaign"]["may_mislead"] == sum(not v["sound"] for v in verdicts)
+    for h in plain["history"]:  # the JSON's verdict is the rule applied to its diagnostics
+        assert h["trust"]["sound"] == trust.verdict(h["metrics"]).sound
+    # the same trials (same seed); with the drop rule an unsound one is dropped, never best
+    assert [h["theta"] for h in drop["history"]] == [h["theta"] for h in plain["history"]]
+    for h in drop["history"]:
+        assert h["dropped"] is (not h["trust"]["sound"] or h["metrics"]["n_obs"] == 0)
+    assert drop["trust"]["best"]["sound"] is True
+    assert (paper["akf"], plain["akf"]) == ("paper", "default")
+    assert paper["history"][0]["metrics"]["ape"] != pytest.approx(
+        plain["history"][0]["metrics"]["ape"], rel=1e-6)
+
+
+def test_tune_says_why_when_the_drop_rule_leaves_nothing() -> None:
+    # seed 4 on DNR+C: every one of the 6 trials is judged "may mislead" (cut-outs)
+    result = _tune("--model", "DNRC", "--strategy", "random", "--budget", "6",
+                   "--executions", "2", "--seed", "4", "--validate", "0", "--drop-untrusted")
+    assert result.exit_code == 2
+    assert "the trust verdict says APE may mislead" in result.output
+    assert "Traceback" not in result.output
+
+
+def test_tune_refuses_an_unknown_preset() -> None:
+    result = _tune("--model", "DN", "--akf", "kalman", "--budget", "1", "--validate", "0")
+    assert result.exit_code != 0 and "unknown AKF preset" in result.output
+    assert "Traceback" not in result.output
