@@ -48,7 +48,11 @@ def observations_on_clock(
     or after its time. Returns ``obs`` (T, m) and ``mask`` (T,). Two observations on one step
     (5 ms apart at most): the later one wins, since it carries the newer information."""
     times = np.asarray(times, dtype=float)
-    values = np.asarray(values, dtype=float).reshape(len(times), -1)
+    values = np.asarray(values, dtype=float)
+    # a pipeline that never tracked returns no observation at all (reshape cannot infer the
+    # width of an empty array): a trial with n_obs = 0, dropped, not a crash
+    values = (values.reshape(len(times), -1) if values.size
+              else np.zeros((len(times), values.shape[-1] if values.ndim == 2 else 3)))
     dt = t[1] - t[0]
     obs = np.zeros((len(t), values.shape[1] if values.size else 3))
     mask = np.zeros(len(t), dtype=bool)

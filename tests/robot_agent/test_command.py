@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 import yaml
 
-from perception.akf import run_akf
+from perception.akf import AKF_PRESETS, run_akf
 from perception.metrics import compute_metrics
 from perception.odometry import observations_on_clock
 from perception.params import ParamSpace, ParamSpec
@@ -229,15 +229,17 @@ def failure(backend: CommandBackend, **kw: object) -> ExecutionFailed:
 
 
 def oracle(
-    times: np.ndarray, values: np.ndarray, spec: SystemSpec, origin: float | None = None
+    times: np.ndarray, values: np.ndarray, spec: SystemSpec, origin: float | None = None,
+    preset: str = "default",
 ) -> dict[str, float]:
     """The in-process path on the same velocities: clock from ``origin`` (default: the first
-    stamp), AKF, metrics."""
-    akf = spec.filter.akf_config()
+    stamp), AKF (the system's settings under ``preset``), metrics and diagnostics."""
+    akf = spec.filter.akf_config(**AKF_PRESETS[preset])
     rel = np.round(times - (times[0] if origin is None else origin), 6)
     clock = np.arange(int(np.floor(rel[-1] / akf.dt + 1e-9)) + 1) * akf.dt
     obs, mask = observations_on_clock(rel, values, clock)
-    return compute_metrics(clock, run_akf(obs[None], mask[None], akf)).row(0)
+    trace = run_akf(obs[None], mask[None], akf, innovations=True)
+    return compute_metrics(clock, trace, diagnostics=True).row(0)
 
 
 # -- happy paths --------------------------------------------------------------------------------
@@ -777,6 +779,8 @@ def agent_cli(*args: str) -> subprocess.CompletedProcess[str]:
          "--recordings is for --robot replay"),
         (["--robot", "trivial", "--run", "true"], "not a declared system"),
         (["--robot", "mars", "--run", "true"], "not a declared system"),
+        (["--model", "DN", "--akf", "kalman"], "unknown AKF preset kalman"),
+        (["--systems", str(TOML), "--run", "true", "--akf", "eq12"], "unknown AKF preset eq12"),
     ],
 )
 def test_agent_command_line_refuses_bad_options(args: list[str], message: str) -> None:
@@ -798,3 +802,24 @@ def test_agent_command_line_builds_the_command_backend(tmp_path: Path) -> None:
     assert done.stderr.strip().splitlines()[-1].startswith("error: ")
     assert "Traceback" not in done.stderr
     assert (tmp_path / "keep").is_dir()
+
+
+def test_the_command_backend_filters_with_the_jobs_preset(motion: Path) -> None:
+    """The job's preset on the system's own filter settings; diagnostics from the same run;
+    only the presets it was given are offered."""
+    cmd = f"{PY} {motion} --format csv --noise 0.02 --seed {{seed}} --out {{out}}"
+    backend = CommandBackend(planar_spec(), cmd, keep_outputs=None)
+    assert backend.capabilities().filters == ["default", "paper"]
+    default, paper = run(backend), backend.run_execution(
+        PARAMS, [0.0] * backend.spec.space.dim, 3, system=backend.spec.name,
+        context="warehouse", akf="paper")
+    assert paper["ape"] != pytest.approx(default["ape"], rel=1e-6)
+    assert paper["n_obs"] == default["n_obs"] == paper["n_innovations"]
+    assert 0.0 <= paper["ljung_box_p"] <= 1.0 and paper["nis_ratio"] > 0
+    only = CommandBackend(planar_spec(), cmd, filters=["default"])
+    assert only.capabilities().filters == ["default"]
+    with pytest.raises(ValueError, match="unknown AKF preset 'paper'"):
+        only.run_execution(PARAMS, [0.0] * only.spec.space.dim, 3, system=only.spec.name,
+                           context="warehouse", akf="paper")
+    with pytest.raises(ValueError, match="unknown AKF preset"):
+        CommandBackend(planar_spec(), cmd, filters=["kalman"])
