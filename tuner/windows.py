@@ -41,7 +41,8 @@ def choose_windows(
     default: int = DEFAULT_WINDOW,
     p_values: dict[int, float] | None = None,
 ) -> tuple[int, dict[int, float]]:
-    """The window with the highest pooled AOL (nats) over ``pilot_thetas`` (P, dim) ×
+    """The window with the highest pooled AOL (nats) over ``pilot_thetas`` (P, dim, θ in
+    [-1, 1]) ×
     ``executions`` executions (the same executions for every candidate), and every
     candidate's AOL. ``system`` must have an ``akf`` field (sim, vo, lo). With ``alpha``
     (module doc) the best candidate must also beat ``default`` significantly, else
@@ -54,11 +55,13 @@ def choose_windows(
         # caller's pool (the study's executions) is left as it was
         system = replace(system, recordings=None)
         system.ensure_recordings(executions, np.random.default_rng(seed))  # type: ignore[attr-defined]
+    # System.run takes physical values; θ in [-1, 1] is the sim's own values only
+    values = system.space.to_values(np.atleast_2d(pilot_thetas))
     scores: dict[int, float] = {}
     per_execution: dict[int, np.ndarray] = {}
     for w in dict.fromkeys([*candidates, *([default] if alpha is not None else [])]):
         trial = replace(system, akf=replace(base, window_q=int(w), window_r=int(w)))
-        m = trial.run(np.atleast_2d(pilot_thetas), executions, np.random.default_rng(seed))
+        m = trial.run(values, executions, np.random.default_rng(seed))
         n = np.asarray(m.n_obs, dtype=float)
         scores[int(w)] = float(np.sum(m.sol) / max(np.sum(n), 1.0))
         per_execution[int(w)] = np.ravel(np.asarray(m.aol, dtype=float))
