@@ -48,7 +48,11 @@ def observations_on_clock(
     or after its time. Returns ``obs`` (T, m) and ``mask`` (T,). Two observations on one step
     (5 ms apart at most): the later one wins, since it carries the newer information."""
     times = np.asarray(times, dtype=float)
-    values = np.asarray(values, dtype=float).reshape(len(times), -1)
+    values = np.asarray(values, dtype=float)
+    # a pipeline that never tracked returns no observation at all (reshape cannot infer the
+    # width of an empty array): a trial with n_obs = 0, dropped, not a crash
+    values = (values.reshape(len(times), -1) if values.size
+              else np.zeros((len(times), values.shape[-1] if values.ndim == 2 else 3)))
     dt = t[1] - t[0]
     obs = np.zeros((len(t), values.shape[1] if values.size else 3))
     mask = np.zeros(len(t), dtype=bool)
@@ -65,12 +69,15 @@ def filter_recordings(
     recordings: list[Recording],
     params: dict[str, int | float],
     akf: AKFConfig,
+    innovations: bool = False,
 ) -> tuple[np.ndarray, FilterTrace]:
     """Replay ``recordings`` (N) through ``backend`` with ``params`` and filter all of them at
-    once: the filter clock ``t`` (T,) in s, covering the longest recording, and the trace."""
+    once: the filter clock ``t`` (T,) in s, covering the longest recording, and the trace
+    (with its innovations when ``innovations``)."""
     t = np.arange(int(np.floor(max(r.duration for r in recordings) / akf.dt)) + 1) * akf.dt
     dense = [observations_on_clock(*backend.observe(r, params), t) for r in recordings]
-    trace = run_akf(np.stack([d[0] for d in dense]), np.stack([d[1] for d in dense]), akf)
+    trace = run_akf(np.stack([d[0] for d in dense]), np.stack([d[1] for d in dense]), akf,
+                    innovations=innovations)
     return t, trace
 
 
@@ -79,17 +86,20 @@ def score_recordings(
     trace: FilterTrace,
     recordings: list[Recording],
     start: float | None = None,
+    diagnostics: bool = False,
 ) -> ExecutionMetrics:
     """Metrics (N,) of a :func:`filter_recordings` trace, SSE against each recording's
-    differentiated motion capture (NaN without it), scored from ``start`` s on."""
+    differentiated motion capture (NaN without it), scored from ``start`` s on; with
+    ``diagnostics`` also the consistency diagnostics (the trace must keep its innovations)."""
     out = []
     for i, rec in enumerate(recordings):
         if rec.has_ground_truth:
             tv, v = reference_velocity(rec.mocap_t, rec.mocap_pose)
             keep = tv <= t[-1]
-            out.append(compute_metrics(t, trace.rows(i), v[None, keep], tv[keep], start=start))
+            out.append(compute_metrics(t, trace.rows(i), v[None, keep], tv[keep], start=start,
+                                       diagnostics=diagnostics))
         else:
-            out.append(compute_metrics(t, trace.rows(i), start=start))
+            out.append(compute_metrics(t, trace.rows(i), start=start, diagnostics=diagnostics))
     return ExecutionMetrics.stack(out)
 
 
@@ -99,8 +109,10 @@ def evaluate_recordings(
     params: dict[str, int | float],
     akf: AKFConfig,
     start: float | None = None,
+    diagnostics: bool = False,
 ) -> ExecutionMetrics:
     """Metrics (N,) of replaying ``recordings`` through ``backend`` with ``params``, scored
-    from ``start`` seconds on (None: the whole execution)."""
-    t, trace = filter_recordings(backend, recordings, params, akf)
-    return score_recordings(t, trace, recordings, start)
+    from ``start`` seconds on (None: the whole execution), with the consistency diagnostics
+    when ``diagnostics``."""
+    t, trace = filter_recordings(backend, recordings, params, akf, innovations=diagnostics)
+    return score_recordings(t, trace, recordings, start, diagnostics)

@@ -58,7 +58,9 @@ from pydantic import (
     StrictStr,
     StringConstraints,
     ValidationError,
+    create_model,
     field_validator,
+    model_serializer,
     model_validator,
 )
 from pydantic_core import PydanticCustomError
@@ -166,6 +168,10 @@ AGENTS_ALL = KEYS.agents_all
 #: In ``Capabilities.contexts``, "every context of this system".
 WILDCARD = "*"
 
+#: The AKF preset of a job that names none, and the only one an agent that predates
+#: ``Capabilities.filters`` runs.
+DEFAULT_FILTER = "default"
+
 #: Messages larger than this are refused before parsing (a job or a result is < 4 KiB).
 MAX_MESSAGE_BYTES = 1 << 20
 
@@ -249,6 +255,9 @@ class Capabilities(BaseModel):
     the ``sse`` it reports is meaningful.
     ``max_leases``: how many jobs the agent runs at once (1: one at a time, the default; the
     server may cap it lower); a pull while it holds that many ends the oldest.
+    ``filters`` (optional, default ``["default"]``): the named AKF presets
+    (``perception.akf.AKF_PRESETS``: ``default``, ``paper``) the robot can filter with; a job's
+    ``akf`` is always one of them. An agent that predates the field runs the default filter only.
     """
 
     model_config = ConfigDict(extra="ignore", frozen=True)
@@ -257,6 +266,8 @@ class Capabilities(BaseModel):
     contexts: dict[Name, Annotated[list[Name], Field(max_length=64)]] = Field(max_length=32)
     has_ground_truth: StrictBool = False
     max_leases: Int = Field(default=1, ge=1, le=MAX_LEASES)
+    filters: list[Name] = Field(default_factory=lambda: [DEFAULT_FILTER], min_length=1,
+                                max_length=16)
 
     @model_validator(mode="after")
     def _contexts_cover_systems(self) -> Capabilities:
@@ -268,10 +279,14 @@ class Capabilities(BaseModel):
             raise ValueError(f"contexts names systems not in systems: {', '.join(extra)}")
         return self
 
-    def can_run(self, system: str, context: str, needs_ground_truth: bool = False) -> bool:
+    def can_run(self, system: str, context: str, needs_ground_truth: bool = False,
+                akf: str = "default") -> bool:
         """The one rule of who may run what: ``system`` is advertised, ``context`` is listed
-        for it (``"*"``: any context), and a job whose objective ``needs_ground_truth`` (an
-        ``sse`` campaign or a validation) goes only to a robot that has it."""
+        for it (``"*"``: any context), a job whose objective ``needs_ground_truth`` (an
+        ``sse`` campaign or a validation) goes only to a robot that has it, and a campaign's
+        filter preset ``akf`` only to a robot that lists it in ``filters``."""
+        if akf not in self.filters:
+            return False
         # Case-insensitive: the server spells contexts canonically ('DN', 'carpet') whatever
         # spelling the agent advertised.
         contexts = {c.casefold() for c in self.contexts.get(system, [])}
@@ -315,6 +330,9 @@ class Job(BaseModel):
     seeds: list[Annotated[Int, Field(ge=0, lt=2**63)]]
     objective: Name
     lease_expires_at: AwareDatetime
+    #: the campaign's AKF preset (``perception.akf.AKF_PRESETS``); the system's filter
+    #: settings (rate, bounds, windows) are the robot's, the preset picks the adaptation rules
+    akf: Name = DEFAULT_FILTER
 
     _iso = field_validator("lease_expires_at", mode="before")(_iso_string)
 
@@ -365,6 +383,18 @@ METRIC_DOMAINS: dict[str, str] = {
 }
 
 
+def _optional_domain(name: str) -> str:
+    spec = METRICS[name]
+    lo = "-1e12" if spec.minimum is None else f"{spec.minimum:g}"
+    hi = "1e12" if spec.maximum is None else f"{spec.maximum:g}"
+    kind = "an integer" if spec.integer else "a finite number"
+    return f"optional: null/omitted or {kind} in [{lo}, {hi}], {spec.unit}"
+
+
+METRIC_DOMAINS.update({name: _optional_domain(name)
+                       for name, spec in METRICS.items() if not spec.core})
+
+
 def _domain(message: str) -> PydanticCustomError:
     """A value of the right type outside its domain: decoded as ``invalid``, not ``malformed``."""
     return PydanticCustomError("domain", message)
@@ -377,7 +407,24 @@ def _finite_or_none(v: Any) -> Any:
     return v
 
 
-class Metrics(BaseModel):
+def _optional_metric_fields() -> dict[str, Any]:
+    """One optional field per optional metric of the registry (``core=False``: the consistency
+    diagnostics): a JSON integer for a counting metric, else a number; null or omitted when
+    not computed."""
+    return {name: (Int | None if spec.integer else Number | None, None)
+            for name, spec in METRICS.items() if not spec.core}
+
+
+#: The optional metrics the wire carries (the registry's ``core=False`` entries at import).
+OPTIONAL_METRICS: tuple[str, ...] = tuple(_optional_metric_fields())
+
+_OptionalMetrics = create_model(  # type: ignore[call-overload]
+    "_OptionalMetrics", __config__=ConfigDict(extra="ignore", frozen=True),
+    **_optional_metric_fields(),
+)
+
+
+class Metrics(_OptionalMetrics):  # type: ignore[misc,valid-type]
     """Metrics of one execution (``perception.metrics``), each within :data:`METRIC_DOMAINS`.
 
     ``sse`` (m/s)² + (rad/s)²: time-averaged squared error against ground truth (None without
@@ -387,6 +434,10 @@ class Metrics(BaseModel):
     received. Types are strict (no ``"0.01"``, no ``true`` or ``2.0`` for ``n_obs``); values
     outside their domain raise a ``domain`` error (decoded as ``invalid``). Backends hand over
     numpy values through :meth:`from_values`.
+
+    The optional fields :data:`OPTIONAL_METRICS` (consistency diagnostics, e.g. ``nis_ratio``,
+    ``ljung_box_p``, ``gap_ape_share``) are each null/omitted or a finite number within the
+    registry's domain (``perception.metrics.METRICS``; a p-value or share in [0, 1], NIS ≥ 0).
     """
 
     model_config = ConfigDict(extra="ignore", frozen=True)
@@ -397,7 +448,7 @@ class Metrics(BaseModel):
     aol: Number | None = None
     n_obs: Int
 
-    @field_validator("sse", "ape", "sol", "aol", mode="before")
+    @field_validator("sse", "ape", "sol", "aol", *OPTIONAL_METRICS, mode="before")
     @classmethod
     def _nan_to_none(cls, v: Any) -> Any:
         return _finite_or_none(v)
@@ -422,7 +473,7 @@ class Metrics(BaseModel):
     def _domains(self) -> Metrics:
         # Bounds from the metrics registry (one source for every layer), then the magnitude
         # cap that keeps a campaign's sums finite.
-        for name in ("sse", "ape", "sol", "n_obs"):
+        for name in ("sse", "ape", "sol", "n_obs", *OPTIONAL_METRICS):
             v = getattr(self, name)
             if v is None:
                 continue
@@ -445,6 +496,13 @@ class Metrics(BaseModel):
                 )
         return self
 
+    @model_serializer(mode="wrap")
+    def _omit_unset_optional(self, handler: Any) -> dict[str, Any]:
+        # An optional metric not computed is omitted (not null): a message from a backend
+        # without diagnostics is byte for byte what it was before they existed.
+        return {k: v for k, v in handler(self).items()
+                if v is not None or k not in OPTIONAL_METRICS}
+
     @classmethod
     def from_values(cls, values: Mapping[str, Any]) -> Metrics:
         """Metrics from a backend's dict of Python or numpy numbers (``perception.metrics``
@@ -458,11 +516,22 @@ class Metrics(BaseModel):
         if n is not None and not isinstance(n, (bool, str)) and float(n).is_integer():
             n = int(n)
         out["n_obs"] = n
-        return cls.model_validate(out)
+        for key in OPTIONAL_METRICS:
+            v = values.get(key)
+            if v is None or isinstance(v, (bool, str)):
+                out[key] = v
+            elif METRICS[key].integer and float(v).is_integer():
+                out[key] = int(v)
+            else:
+                out[key] = _finite_or_none(float(v))
+        return cls.model_validate({k: v for k, v in out.items() if v is not None})
 
     def as_floats(self) -> dict[str, float]:
-        """Plain floats for the tuner and storage: null becomes NaN."""
-        return {k: (float("nan") if v is None else float(v)) for k, v in self.model_dump().items()}
+        """Plain floats for the tuner and storage: null becomes NaN; an optional metric is
+        left out when it was not sent (or null)."""
+        return {k: (float("nan") if v is None else float(v))
+                for k, v in self.model_dump().items()
+                if v is not None or k not in OPTIONAL_METRICS}
 
 
 #: Longest failure reason (characters, one line).
