@@ -641,3 +641,19 @@ def test_parameter_views_draw_when_opened(site: Site, page: Page, shots: Path) -
     page.page.locator('[data-testid="params-views"]').scroll_into_view_if_needed()
     page.shot(shots / "campaign-1000-parameters.png")
     assert page.errors == []
+
+
+def test_agents_page_lists_agents_offline_without_a_token(site: Site, page: Page,
+                                                          shots: Path) -> None:
+    """The site's robots pull through the engine and never declare a liveliness token: the
+    agents page lists them offline, with their last pull, and loads without a console error."""
+    r = page.open(site.url + "/agents", ready=False)
+    assert r.status == 200
+    rows = page.page.locator("tr[data-agent]")
+    names = sorted(rows.nth(i).get_attribute("data-agent") for i in range(rows.count()))
+    assert names == sorted(a.name for a in site.engine.list_agents()) and names
+    for i in range(rows.count()):
+        assert rows.nth(i).locator("[data-online]").inner_text().strip() == "offline"
+    assert page.page.locator("nav a[href='/agents']").count() == 1
+    assert page.errors == []
+    page.shot(shots / "agents.png")
