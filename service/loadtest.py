@@ -58,13 +58,13 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def wait_for(predicate: Callable[[], Any], timeout: float, what: str) -> Any:
+def wait_for(predicate: Callable[[], Any], timeout: float, what: str, poll: float = 0.05) -> Any:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         value = predicate()
         if value:
             return value
-        time.sleep(0.05)
+        time.sleep(poll)
     raise RuntimeError(f"timed out waiting for {what}")
 
 
@@ -365,8 +365,9 @@ def run_load(fleet: Fleet, cids: list[int], agents: int, processes: int,
         for group, out in zip(groups, outs, strict=True)
     ]
     try:
+        # Four status reads a second: enough for the wall time, little load on the server.
         wait_for(lambda: all(fleet.status(c)["status"] == "completed" for c in cids),
-                 timeout, "the campaigns")
+                 timeout, "the campaigns", poll=0.25)
         wall = time.monotonic() - t0
         cpu1, hwm = proc_stats(fleet.server.pid)
     finally:

@@ -17,7 +17,7 @@ from service.loadtest import EXECUTIONS, Fleet, check_database, database, run_lo
 pytestmark = pytest.mark.slow
 
 AGENTS = 50
-PROCESSES = 5
+PROCESSES = 2  # 25 agents (threads) per process: two interpreters to start, not five
 CAMPAIGNS = 4
 TRIALS = 30  # 4 × 30 × 3 = 360 executions: seconds of recording, also on 2 loaded cores
 
