@@ -218,6 +218,10 @@ def _trial_row(m: TrialModel | Any, executions_recorded: int, conflicts: int = 0
     )
 
 
+#: Conflicting results stored per execution: more say nothing new, and an agent that keeps
+#: sending different results must not grow the table without bound (later ones are only acked).
+MAX_CONFLICTS_PER_EXECUTION = 8
+
 #: Relative tolerance under which two reports of one execution are the same result (a retry,
 #: or a deterministic re-run of the same seed): JSON carries doubles exactly, this only
 #: absorbs another encoder's last-digit rounding.
@@ -1046,6 +1050,10 @@ class SqlStore(Store):
         """Store a second, different result of execution ``index`` and apply the campaign's
         conflict policy (``records.DEFAULT_CONFLICT_POLICY``), in the report's transaction
         (the caller holds the trial's lock). Returns the action taken."""
+        stored = s.scalar(select(func.count()).select_from(_CONFLICTS).where(
+            _CONFLICTS.c.trial_id == trial.id, _CONFLICTS.c.exec_index == index))
+        if stored >= MAX_CONFLICTS_PER_EXECUTION:
+            return "ignored"  # acknowledged as a conflict, not stored again (see the constant)
         policy = conflict_policy(campaign.options)
         action, rerun_id = "kept", None
         if campaign.kind == TUNING and policy != "keep_first" and trial.state != "cancelled":

@@ -269,6 +269,22 @@ def test_a_conflicting_result_is_stored_and_the_trial_re_run(
         store.list_conflicts(10**6)
 
 
+def test_an_agent_that_keeps_sending_different_results_cannot_grow_the_table(
+    store: SqlStore, queue: Queue
+) -> None:
+    from service.storage.sql import MAX_CONFLICTS_PER_EXECUTION
+
+    queue(store, 1, executions_per_trial=2, options={"conflicts": "keep_first"})
+    lease = store.take_lease("a", ANY_SIM)
+    assert lease is not None
+    store.record_execution(lease.job_id, lease.trial_id, 0, METRICS, "a")
+    for k in range(3 * MAX_CONFLICTS_PER_EXECUTION):
+        other = {**METRICS, "ape": 0.5 + k}
+        assert store.record_execution(lease.job_id, lease.trial_id, 0, other, "a") == "conflict"
+    assert len(store.list_conflicts(lease.trial_id)) == MAX_CONFLICTS_PER_EXECUTION
+    assert store.get_trial(lease.trial_id).conflicts == MAX_CONFLICTS_PER_EXECUTION
+
+
 def test_conflict_policy_drop_and_keep_first(store: SqlStore, queue: Queue) -> None:
     cid, tid = _conflicted_trial(store, queue, "drop")
     trial = store.get_trial(tid)
