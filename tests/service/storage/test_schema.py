@@ -93,3 +93,30 @@ def test_a_new_metric_needs_no_schema_change(db_url: str) -> None:
     finally:
         METRICS.pop("nis_ratio")
         store.close()
+
+
+def test_a_first_release_database_gets_the_conflicts_table(db_url: str) -> None:
+    """Upgrade step 5: an old database stores conflicting results like a new one."""
+    write_v0_database(db_url)
+    store = SqlStore(db_url)
+    try:
+        assert "exec_index" in _columns(db_url, "execution_conflicts")
+        _, queued = store.list_trials(1)
+        lease = store.take_lease("sim-1", ANY_SIM, now=NOW)
+        assert lease is not None and lease.trial_id == queued.id
+        metrics = {"sse": 0.1, "ape": 0.2, "sol": 3.0, "aol": 0.5, "n_obs": 6}
+        assert store.record_execution(lease.job_id, queued.id, 0, metrics, "sim-1",
+                                      now=NOW) == "recorded"
+        other = {**metrics, "ape": 0.3}
+        assert store.record_execution(lease.job_id, queued.id, 0, other, "sim-1",
+                                      now=NOW) == "conflict"
+        # An old campaign has no stored policy: the default applies (re-run its θ).
+        (c,) = store.list_conflicts(queued.id)
+        assert c.action == "rerun" and store.get_trial(queued.id).conflicts == 1
+    finally:
+        store.close()
+    again = SqlStore(db_url)  # the step is idempotent
+    try:
+        assert len(again.list_conflicts(queued.id)) == 1
+    finally:
+        again.close()
