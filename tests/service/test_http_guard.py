@@ -235,6 +235,21 @@ def test_protected_reads(open_settings: Settings) -> None:
             assert c.get(url, headers=auth).status_code == 200, url
         assert c.get("/api/health").status_code == 200
         assert c.get("/static/report.js").status_code == 200
+        # A page is refused with the unlock page (it asks for the token; no data of ours),
+        # the API and the documents for programs with the JSON 401.
+        for url in ("/", "/campaigns/1", "/campaigns/1/trials/2", "/compare?a=1&b=2"):
+            r = c.get(url)
+            assert r.status_code == 401 and r.headers["content-type"].startswith("text/html")
+            assert 'data-testid="unlock"' in r.text and "/static/unlock.js" in r.text
+            assert "report-data" not in r.text
+            assert c.head(url).status_code == 401 and c.head(url).content == b""
+        for url in ("/api/campaigns", "/openapi.json", "/docs"):
+            r = c.get(url)
+            assert r.status_code == 401 and r.json() == {
+                "detail": "missing or invalid bearer token"}, url
+        assert c.get("/", headers={"Authorization": "Bearer wrong"}).status_code == 401
+        assert c.post("/campaigns/1", json={}).headers["content-type"].startswith(
+            "application/json")  # a mutating request never gets the page
     s = s.model_copy(update={"api_protect_reads": False})
     with _client(s) as c:
         assert c.get("/api/campaigns").status_code == 200
