@@ -20,6 +20,12 @@ Options beyond the budget (all off by default, and then the campaign behaves as 
   They are asked right after the baseline, as the start of the initial design (the strategy's
   own space-filling design fills the rest); they are this campaign's trials, run here, while
   the earlier campaigns' trials are never counted as this campaign's.
+- ``prior``: trials of earlier campaigns of the same system (``TrialRecord`` list, e.g. the
+  other context's ``records``), told to the strategy as extra points whose noise variance is
+  ``PRIOR_NOISE`` × the variance of their model values (:meth:`Campaign.prior_history`): they
+  shape the GP from the first proposal, a measured trial of this campaign outweighs them, and
+  they are never this campaign's trials (not in ``records``, the budget, ``best`` or the
+  report). Only a strategy that takes per-point noise (``gp-bo``) can use them.
 - ``stop``: a :class:`StopRule`; the campaign stops before its budget when the expected
   improvement at ``patience`` successive model proposals stayed below ``ei_fraction`` of
   the best value, and ``stopped`` says why.
@@ -38,6 +44,10 @@ from tuner import objectives, strategies
 from tuner.executions import ExecutionPolicy
 
 ROLES: tuple[str, ...] = ("trial", "baseline")
+#: noise variance of a prior point (``Campaign.prior``), as a fraction of the variance of the
+#: prior's model values: SD ≈ 0.3 of their spread, so the other context's landscape guides the
+#: GP while one of this campaign's own trials at the same place outweighs it about tenfold
+PRIOR_NOISE = 0.1
 
 
 @dataclass(frozen=True)
@@ -113,6 +123,8 @@ class Campaign:
     baseline: Sequence[float] | np.ndarray | None = None
     warm_start: Sequence[Sequence[float] | np.ndarray] = ()
     stop: StopRule | Mapping[str, Any] | None = None
+    #: earlier campaigns' trials for the strategy's prior (module docstring)
+    prior: Sequence[TrialRecord] = ()
     #: why the campaign stopped before its budget (None: it did not)
     stopped: str | None = None
     #: EI / |best| at each model-based proposal (the stop rule's evidence), in ask order
@@ -133,6 +145,11 @@ class Campaign:
         if self.baseline is not None:
             self.baseline = _unit_theta("baseline", self.baseline, self.dim)
         self.warm_start = [_unit_theta("warm_start θ", t, self.dim) for t in self.warm_start]
+        self.prior = [dataclasses.replace(r, theta=_unit_theta("prior θ", r.theta, self.dim))
+                      for r in self.prior]
+        if self.prior and not strategies.takes_noise(self.strategy):
+            raise ValueError(f"a prior from earlier campaigns needs a strategy that takes "
+                             f"per-point noise (gp-bo), not {self.strategy!r}")
         if self.baseline is not None and self.baseline_record() is None:
             # Rows rebuilt from storage carry no role: the first record at the baseline θ is it.
             for i, r in enumerate(self.records):
@@ -190,6 +207,9 @@ class Campaign:
         """Variance of ``r``'s model value: per-execution model variance (floored at the
         campaign's median, ``tuner.executions``) over its executions; 0 when unknown."""
         v = self._exec_model_var(r)
+        if v is None and r.executions == 1 and not r.dropped and objectives.is_valid_raw(
+                self._objective, r.raw(self._objective)):
+            v = 0.0  # one execution has no sample variance: the campaign's floor stands in
         if v is None or r.executions < 1:
             return 0.0
         return max(v, self._var_floor() if floor is None else floor) / r.executions
@@ -212,16 +232,37 @@ class Campaign:
                          float(np.sqrt(self.model_noise(best))))
         return pol.more(partial.executions, m, se, incumbent)
 
+    def prior_history(self) -> tuple[list[tuple[np.ndarray, float]], list[float]]:
+        """The prior's (θ, model value) pairs and the noise variance of each (model units):
+        valid, not dropped, and not at a θ this campaign has measured (its own trial there
+        supersedes the prior's)."""
+        own = [r.theta for r in self.records] + list(self.pending)
+        pairs = []
+        for r in self.prior:
+            raw = r.raw(self._objective)
+            if r.dropped or not objectives.is_valid_raw(self._objective, raw) or any(
+                    np.array_equal(r.theta, t) for t in own):
+                continue
+            pairs.append((r.theta, objectives.model_value(self._objective, raw)))
+        if not pairs:
+            return [], []
+        spread = float(np.var([v for _, v in pairs])) if len(pairs) > 1 else 1.0
+        return pairs, [PRIOR_NOISE * (spread or 1.0)] * len(pairs)
+
     def _strategy(self) -> strategies.Strategy:
         history = list(zip([r.theta for r in self.records], self.model_values(), strict=True))
+        prior, prior_var = self.prior_history()
         s = strategies.rebuild(
-            self.strategy, self.seed, history, pending=self.pending, dim=self.dim,
+            self.strategy, self.seed, prior + history, pending=self.pending, dim=self.dim,
             **self.strategy_options,
         )
-        if self.policy.adaptive and hasattr(s, "set_noise") and self.records:
+        if (self.policy.adaptive or prior) and hasattr(s, "set_noise") and (
+                self.records or prior):
             floor = self._var_floor()
-            s.set_noise([r.theta for r in self.records],
-                        [self.model_noise(r, floor) for r in self.records])
+            own = [self.model_noise(r, floor) if self.policy.adaptive else 0.0
+                   for r in self.records]
+            s.set_noise([t for t, _ in prior] + [r.theta for r in self.records],
+                        prior_var + own)
         return s
 
     def _queued(self) -> list[np.ndarray]:

@@ -29,6 +29,10 @@ from dataclasses import dataclass
 from typing import Any
 
 POLICIES: tuple[str, ...] = ("fixed", "adaptive")
+#: when a raced trial stops before ``max``: ``worse`` only when it is worse than the incumbent
+#: beyond both intervals; ``decided`` also when it is better beyond both (its rank against the
+#: incumbent is settled either way, so more executions would not change the choice)
+RACES: tuple[str, ...] = ("worse", "decided")
 
 
 @dataclass(frozen=True)
@@ -40,6 +44,8 @@ class ExecutionPolicy:
     max: int = 10
     #: width of the racing bounds, in standard errors
     z: float = 1.0
+    #: when a trial stops early (``RACES``)
+    race: str = "worse"
 
     def __post_init__(self) -> None:
         if self.policy not in POLICIES:
@@ -48,9 +54,12 @@ class ExecutionPolicy:
         for label, v in (("min", self.min), ("max", self.max)):
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"executions {label} must be an integer >= 1, got {v!r}")
-        if self.policy == "adaptive" and not 2 <= self.min <= self.max:
-            raise ValueError(f"adaptive executions need 2 <= min <= max, got min {self.min}, "
+        if self.policy == "adaptive" and not 1 <= self.min <= self.max:
+            raise ValueError(f"adaptive executions need 1 <= min <= max, got min {self.min}, "
                              f"max {self.max}")
+        if self.race not in RACES:
+            raise ValueError(f"unknown executions race {self.race!r}; choose one of "
+                             f"{', '.join(RACES)}")
         if isinstance(self.z, bool) or not isinstance(self.z, int | float) or not (
                 math.isfinite(self.z) and self.z >= 0):
             raise ValueError(f"executions z must be a finite number >= 0, got {self.z!r}")
@@ -67,7 +76,11 @@ class ExecutionPolicy:
     def as_dict(self) -> dict[str, Any]:
         if not self.adaptive:
             return {"policy": "fixed", "n": self.max}
-        return {"policy": "adaptive", "min": self.min, "max": self.max, "z": self.z}
+        out: dict[str, Any] = {"policy": "adaptive", "min": self.min, "max": self.max,
+                               "z": self.z}
+        if self.race != "worse":
+            out["race"] = self.race
+        return out
 
     @staticmethod
     def parse(spec: ExecutionPolicy | Mapping[str, Any] | int | None,
@@ -82,19 +95,19 @@ class ExecutionPolicy:
         if not isinstance(spec, Mapping):
             raise ValueError(f"executions must be a mapping such as {{'policy': 'adaptive', "
                              f"'min': 2, 'max': 10}}, got {spec!r}")
-        unknown = sorted(set(spec) - {"policy", "n", "min", "max", "z"})
+        unknown = sorted(set(spec) - {"policy", "n", "min", "max", "z", "race"})
         if unknown:
             raise ValueError(f"unknown executions option(s): {', '.join(map(str, unknown))}")
         policy = spec.get("policy", "fixed")
         if policy == "fixed":
-            if "min" in spec or "z" in spec:
+            if "min" in spec or "z" in spec or "race" in spec:
                 raise ValueError("a fixed executions policy takes only 'n'")
             n = spec.get("n", spec.get("max", default_n))
             return ExecutionPolicy("fixed", min=min(2, n) if isinstance(n, int) else n, max=n)
         if "n" in spec:
             raise ValueError("an adaptive executions policy takes 'min' and 'max', not 'n'")
         return ExecutionPolicy(policy, min=spec.get("min", 2), max=spec.get("max", 10),
-                               z=spec.get("z", 1.0))
+                               z=spec.get("z", 1.0), race=spec.get("race", "worse"))
 
     def more(self, n: int, m: float, se: float, incumbent: tuple[float, float] | None,
              dropped: bool = False) -> int:
@@ -105,5 +118,7 @@ class ExecutionPolicy:
         if incumbent is not None:
             m_b, se_b = incumbent
             if m - self.z * se >= m_b + self.z * se_b:
+                return 0
+            if self.race == "decided" and m + self.z * se < m_b - self.z * se_b:
                 return 0
         return min(self.max, 2 * n) - n

@@ -77,6 +77,7 @@ def run_campaign(
     baseline: Sequence[float] | np.ndarray | None = None,
     warm_start: Sequence[Sequence[float] | np.ndarray] = (),
     stop: StopRule | Mapping[str, Any] | None = None,
+    prior: Sequence[TrialRecord] = (),
     **strategy_options: object,
 ) -> Campaign:
     """Run ``budget`` trials of ``executions`` executions each; ``batch`` θ per ask.
@@ -84,8 +85,9 @@ def run_campaign(
     A batch is run in one ``system.run`` call (vectorised for the simulator); a batch asked
     before earlier results are told is what a service with ``batch`` robots would see.
     ``policy`` (``tuner.executions``; None: ``executions`` each), ``baseline`` (θ),
-    ``warm_start`` (θ list, see ``tuner.campaign.warm_thetas``) and ``stop`` are the
-    campaign's options (``tuner.campaign``).
+    ``warm_start`` (θ list, see ``tuner.campaign.warm_thetas``), ``prior`` (earlier
+    campaigns' records for the GP) and ``stop`` are the campaign's options
+    (``tuner.campaign``).
     """
     obj = objectives.parse_objective(objective)
     objectives.require_ground_truth(obj, system.has_ground_truth)
@@ -95,7 +97,7 @@ def run_campaign(
         obj.value, strategy, seed, budget, system.space.dim,
         strategy_options=dict(strategy_options),
         executions=policy if policy is not None else executions,
-        baseline=baseline, warm_start=list(warm_start), stop=stop,
+        baseline=baseline, warm_start=list(warm_start), stop=stop, prior=list(prior),
     )
     rng = np.random.default_rng(np.random.SeedSequence([seed, 1]))
 

@@ -39,7 +39,8 @@ def test_policy_parses_the_spec_and_defaults_to_fixed() -> None:
 
 
 @pytest.mark.parametrize("spec", [
-    {"policy": "adaptive", "min": 1, "max": 10}, {"policy": "adaptive", "min": 5, "max": 4},
+    {"policy": "adaptive", "min": 0, "max": 10}, {"policy": "adaptive", "min": 5, "max": 4},
+    {"policy": "adaptive", "race": "sometimes"}, {"policy": "fixed", "race": "decided"},
     {"policy": "racing"}, {"policy": "adaptive", "n": 3}, {"policy": "fixed", "min": 2},
     {"policy": "adaptive", "min": "2"}, {"policy": "adaptive", "min": True},
     {"policy": "adaptive", "z": -1}, {"policy": "adaptive", "z": float("nan")},
@@ -60,6 +61,32 @@ def test_racing_rule_doubles_while_the_trial_could_be_best() -> None:
     assert p.more(4, -3.5, 0.1, (-3.0, 0.05)) == 4    # looks better: runs to max
     assert p.more(2, -3.5, 0.1, None, dropped=True) == 0
     assert ExecutionPolicy("fixed", 2, 10).more(2, -3.5, 0.1, None) == 0
+
+
+def test_decided_race_also_stops_a_trial_that_is_clearly_better() -> None:
+    p = ExecutionPolicy.parse({"policy": "adaptive", "min": 1, "max": 10, "race": "decided"})
+    assert p.first == 1 and p.as_dict()["race"] == "decided"
+    assert ExecutionPolicy.parse(p.as_dict()) == p
+    assert p.more(1, -3.0, 0.1, None) == 1             # no incumbent: 1 -> 2 -> 4 -> 8 -> 10
+    assert p.more(1, -2.0, 0.1, (-3.0, 0.05)) == 0     # worse beyond both intervals
+    assert p.more(1, -4.0, 0.1, (-3.0, 0.05)) == 0     # better beyond both: rank settled
+    assert p.more(2, -3.1, 0.1, (-3.0, 0.05)) == 2     # overlapping: could go either way
+    assert ExecutionPolicy("adaptive", 1, 10).more(4, -4.0, 0.1, (-3.0, 0.05)) == 4  # worse
+
+
+def test_one_execution_trials_borrow_the_campaigns_variance() -> None:
+    """A trial of 1 execution has no sample variance: its noise is the campaign's median
+    per-execution variance over 1, not 0 (which would make it look certain)."""
+    system = NoisyBowl()
+    c = run_campaign(system, "ape", "random", budget=12, executions=10, seed=4,
+                     policy={"policy": "adaptive", "min": 1, "max": 10, "race": "decided"})
+    ones = [r for r in c.records if r.executions == 1]
+    assert ones and c.records[0].executions == 10  # no incumbent yet: the first runs to max
+    floor = c._var_floor()
+    assert floor > 0
+    for r in ones:
+        assert c.model_noise(r) == pytest.approx(floor)
+    assert executions_used(c) < 0.5 * 12 * 10
 
 
 def test_adaptive_campaign_spends_fewer_executions_on_hopeless_trials() -> None:
@@ -166,3 +193,30 @@ def test_stop_rule_ends_a_campaign_early_and_says_why() -> None:
 def test_bad_stop_rules_are_refused(spec) -> None:
     with pytest.raises((ValueError, TypeError), match="stop"):
         Campaign("ape", stop=spec)
+
+
+def test_a_prior_from_an_earlier_campaign_shapes_the_gp_but_is_not_this_campaigns() -> None:
+    system = NoisyBowl()
+    earlier = run_campaign(system, "ape", "random", budget=15, executions=3, seed=5)
+    cold = Campaign("ape", "gp-bo", 6, 3, system.space.dim)
+    warm = Campaign("ape", "gp-bo", 6, 3, system.space.dim, prior=earlier.records)
+    # Cold, the first θ is the seed's initial design; with 15 prior points it is a model
+    # proposal, pulled towards the prior's best region.
+    design = cold._strategy().initial_design
+    first_cold, first_warm = cold.ask(1)[0], warm.ask(1)[0]
+    assert np.allclose(first_cold, design[0])
+    assert not any(np.allclose(first_warm, d) for d in design)
+    best_prior = earlier.best().theta
+    assert np.linalg.norm(first_warm - best_prior) < np.linalg.norm(first_cold - best_prior)
+    pairs, noise = warm.prior_history()
+    assert len(pairs) == 15 and len(set(noise)) == 1 and noise[0] > 0
+    # Never this campaign's: not in its records, its budget or its best.
+    assert warm.records == [] and warm.remaining == 2 and warm.best() is None
+    # A θ this campaign measured itself supersedes the prior's point there.
+    warm.discard(first_warm)
+    again = Campaign("ape", "gp-bo", 6, 3, system.space.dim, prior=earlier.records,
+                     warm_start=[best_prior])
+    assert np.array_equal(again.ask(1)[0], best_prior)
+    assert len(again.prior_history()[0]) == 14
+    with pytest.raises(ValueError, match="per-point noise"):
+        Campaign("ape", "random", 0, 3, system.space.dim, prior=earlier.records)

@@ -78,3 +78,9 @@ def rebuild(
     cls = strategy_class(name)
     _check_options(cls, options)
     return cls.rebuild(seed, history, pending=pending, dim=dim, **options)
+
+
+def takes_noise(name: str) -> bool:
+    """Whether strategy ``name`` accepts per-point noise (``set_noise``: adaptive executions'
+    trial noise, a campaign's prior points)."""
+    return hasattr(strategy_class(name), "set_noise")
