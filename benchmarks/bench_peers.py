@@ -66,7 +66,12 @@ ADAPTIVE_TRIALS = 60
 ADAPTIVE = {"policy": "adaptive", "min": 2, "max": 10}
 VALIDATE_EXECUTIONS = 50
 EXECUTION_CHECKPOINTS: tuple[int, ...] = (40, 60, 80, 100, 120, 150, 200, 250, 300)
-TRIAL_CHECKPOINTS: tuple[int, ...] = (5, 10, 15, 20, 25, 30)
+TRIAL_CHECKPOINTS: tuple[int, ...] = (1, 2, 3, 5, 10, 15, 20, 25, 30)
+#: warm-started variants (``--warm-only`` runs these with ``WARM_TRIALS`` trials): the 5 best θ
+#: open the initial design; the DN campaign's trials as the GP's prior (``Campaign.prior``,
+#: extra points with inflated noise); both
+WARM_VARIANTS: tuple[str, ...] = ("gp-bo warm", "gp-bo warm prior", "gp-bo warm both")
+WARM_TRIALS = 10
 WARM_SIZE = 5
 OPTUNA_METHODS: tuple[str, ...] = ("optuna-tpe", "optuna-cmaes")
 
@@ -127,22 +132,31 @@ def _records_within(c: Campaign, executions: int) -> int:
 
 
 def bench_model(
-    model: str, seeds: list[int], base_seed: int, warm_from: dict[int, Campaign] | None
+    model: str, seeds: list[int], base_seed: int, warm_from: dict[int, Campaign] | None,
+    warm_only: bool = False,
 ) -> tuple[dict[str, Any], dict[int, Campaign]]:
-    """Every method × seed on one model; DN's fixed campaigns warm-start the later models."""
+    """Every method × seed on one model; DN's fixed campaigns warm-start the later models.
+    ``warm_only``: gp-bo fixed and the warm variants alone (``WARM_TRIALS`` trials each)."""
     system = SimSystem(model=SensorModel.parse(model))
     m_index = ("DN", "DNR", "DNRC").index(model)
     dim = system.space.dim
     runs: list[tuple[str, int, Campaign]] = []
+    warm_trials = WARM_TRIALS if warm_only else TRIALS
     for s in seeds:
         runs.append(("gp-bo fixed", s, Campaign("ape", "gp-bo", s, TRIALS, dim)))
-        runs.append(("gp-bo adaptive", s, Campaign("ape", "gp-bo", s, ADAPTIVE_TRIALS, dim,
-                                                   executions=ADAPTIVE)))
-        runs.append(("random", s, Campaign("ape", "random", s, TRIALS, dim)))
+        if not warm_only:
+            runs.append(("gp-bo adaptive", s, Campaign("ape", "gp-bo", s, ADAPTIVE_TRIALS, dim,
+                                                       executions=ADAPTIVE)))
+            runs.append(("random", s, Campaign("ape", "random", s, TRIALS, dim)))
         if warm_from is not None:
             warm = warm_thetas([warm_from[s]], WARM_SIZE)
-            runs.append(("gp-bo warm", s, Campaign("ape", "gp-bo", s, TRIALS, dim,
+            prior = list(warm_from[s].records)
+            runs.append(("gp-bo warm", s, Campaign("ape", "gp-bo", s, warm_trials, dim,
                                                    warm_start=warm)))
+            runs.append(("gp-bo warm prior", s, Campaign("ape", "gp-bo", s, warm_trials, dim,
+                                                         prior=prior)))
+            runs.append(("gp-bo warm both", s, Campaign("ape", "gp-bo", s, warm_trials, dim,
+                                                        warm_start=warm, prior=prior)))
 
     def trial_rng(seed: int, i: int) -> np.random.Generator:
         # Common random numbers: trial i of every method of one seed runs the same executions.
@@ -164,9 +178,10 @@ def bench_model(
                   progress=progress, trial_rng=lambda j, i: trial_rng(runs[j][1], i))
     ours_s = time.perf_counter() - t0
     t1 = time.perf_counter()
-    optuna_runs = run_optuna(system, list(OPTUNA_METHODS), seeds, trial_rng)
-    runs += [(name, s, c) for (name, s), c in zip(
-        [(n, s) for n in OPTUNA_METHODS for s in seeds], optuna_runs, strict=True)]
+    if not warm_only:
+        optuna_runs = run_optuna(system, list(OPTUNA_METHODS), seeds, trial_rng)
+        runs += [(name, s, c) for (name, s), c in zip(
+            [(n, s) for n in OPTUNA_METHODS for s in seeds], optuna_runs, strict=True)]
     optuna_s = time.perf_counter() - t1
     log(f"[{model}] tuned: ours {ours_s:.0f} s, optuna {optuna_s:.0f} s")
 
@@ -198,8 +213,9 @@ def bench_model(
         if name == "gp-bo adaptive":
             entry["by_executions"] = {
                 str(e): val(s, _best_at(c, _records_within(c, e))) for e in EXECUTION_CHECKPOINTS}
-        if name in ("gp-bo fixed", "gp-bo warm"):
-            entry["by_trials"] = {str(k): val(s, _best_at(c, k)) for k in TRIAL_CHECKPOINTS}
+        if name == "gp-bo fixed" or name in WARM_VARIANTS:
+            entry["by_trials"] = {str(k): val(s, _best_at(c, k)) for k in TRIAL_CHECKPOINTS
+                                  if k <= c.budget}
         obj = objectives.Objective.APE
         best = c.best()
         entry["best_ape"] = None if best is None else best.raw(obj)
@@ -233,31 +249,39 @@ def summarise(models: list[dict[str, Any]]) -> dict[str, Any]:
                 "trials_median": float(np.median([r["records_at_equal"] for r in mine])),
             }
         fixed_sse = table["gp-bo fixed"]["sse_median"]
+        summary: dict[str, Any] = {"table": table, "fixed_sse_median": fixed_sse}
         adaptive = [r for r in rows if r["method"] == "gp-bo adaptive"]
-        reach = None
-        curve = {}
-        for e in EXECUTION_CHECKPOINTS:
-            curve[e] = _median([r["by_executions"][str(e)] for r in adaptive])
-            if reach is None and curve[e] <= fixed_sse:
-                reach = e
-        summary: dict[str, Any] = {
-            "table": table, "fixed_sse_median": fixed_sse, "adaptive_curve": curve,
-            "adaptive_reach_executions": reach,
-            "gp_over_tpe": fixed_sse / table["optuna-tpe"]["sse_median"],
-            "gp_over_cmaes": fixed_sse / table["optuna-cmaes"]["sse_median"],
-            "adaptive_over_tpe": table["gp-bo adaptive"]["sse_median"]
-            / table["optuna-tpe"]["sse_median"],
-        }
-        warm = [r for r in rows if r["method"] == "gp-bo warm"]
-        if warm:
-            fixed = [r for r in rows if r["method"] == "gp-bo fixed"]
-            cold30 = _median([r["by_trials"][str(TRIALS)] for r in fixed])
-            wcurve = {k: _median([r["by_trials"][str(k)] for r in warm]) for k in TRIAL_CHECKPOINTS}
+        if adaptive:
+            reach = None
+            curve = {}
+            for e in EXECUTION_CHECKPOINTS:
+                curve[e] = _median([r["by_executions"][str(e)] for r in adaptive])
+                if reach is None and curve[e] <= fixed_sse:
+                    reach = e
+            summary.update({
+                "adaptive_curve": curve, "adaptive_reach_executions": reach,
+                "gp_over_tpe": fixed_sse / table["optuna-tpe"]["sse_median"],
+                "gp_over_cmaes": fixed_sse / table["optuna-cmaes"]["sse_median"],
+                "adaptive_over_tpe": table["gp-bo adaptive"]["sse_median"]
+                / table["optuna-tpe"]["sse_median"],
+            })
+        fixed = [r for r in rows if r["method"] == "gp-bo fixed"]
+        cold30 = _median([r["by_trials"][str(TRIALS)] for r in fixed])
+        for variant in WARM_VARIANTS:
+            warm = [r for r in rows if r["method"] == variant]
+            if not warm:
+                continue
+            ks = [k for k in TRIAL_CHECKPOINTS if str(k) in warm[0]["by_trials"]]
+            wcurve = {k: _median([r["by_trials"][str(k)] for r in warm]) for k in ks}
             ccurve = {k: _median([r["by_trials"][str(k)] for r in fixed])
                       for k in TRIAL_CHECKPOINTS}
-            summary.update(cold30=cold30, warm_curve=wcurve, cold_curve=ccurve,
-                           warm_reach_trials=next(
-                               (k for k in TRIAL_CHECKPOINTS if wcurve[k] <= cold30), None))
+            summary.setdefault("warm", {})[variant] = {
+                "curve": wcurve,
+                "reach_trials": next((k for k in ks if wcurve[k] <= cold30), None)}
+            summary.update(cold30=cold30, cold_curve=ccurve)
+            if variant == "gp-bo warm":
+                summary.update(warm_curve=wcurve,
+                               warm_reach_trials=summary["warm"][variant]["reach_trials"])
         out[m["model"]] = summary
     return out
 
@@ -281,26 +305,38 @@ def markdown(summary: dict[str, Any], seeds: list[int], seconds: float) -> str:
               + " | reached at |",
               "|---|---|" + "---|" * len(EXECUTION_CHECKPOINTS) + "---|"]
     for model, s in summary.items():
+        if "adaptive_curve" not in s:
+            continue
         reach = s["adaptive_reach_executions"]
         lines.append(f"| {model} | {s['fixed_sse_median']:.3g} | " + " | ".join(
             f"{s['adaptive_curve'][e]:.3g}" for e in EXECUTION_CHECKPOINTS) + " | "
             + ("not within 300" if reach is None else
                f"{reach} ({reach / (TRIALS * EXECUTIONS):.0%})") + " |")
-    warm = {m: s for m, s in summary.items() if "warm_curve" in s}
+    warm = {m: s for m, s in summary.items() if "warm" in s}
     if warm:
-        lines += ["", "Warm start (DN → DNRC, 5 best θ of the same seed's DN gp-bo campaign "
-                  "open the initial design): median best-so-far validation SSE by trials.", "",
-                  "| model | campaign | " + " | ".join(str(k) for k in TRIAL_CHECKPOINTS)
+        lines += ["", "Warm start (DN → DNRC; design: the 5 best θ of the same seed's DN gp-bo "
+                  "campaign open the initial design; prior: its 30 trials as GP points with "
+                  "inflated noise): median best-so-far validation SSE by trials (– : not run).",
+                  "", "| model | campaign | " + " | ".join(str(k) for k in TRIAL_CHECKPOINTS)
                   + " | reaches cold@30 at |", "|---|---|" + "---|" * len(TRIAL_CHECKPOINTS)
                   + "---|"]
         for model, s in warm.items():
-            for label, curve in (("cold", s["cold_curve"]), ("warm", s["warm_curve"])):
-                reach = s["warm_reach_trials"] if label == "warm" else TRIALS
+            curves = [("cold", s["cold_curve"], TRIALS)] + [
+                (name, w["curve"], w["reach_trials"]) for name, w in s["warm"].items()]
+            for label, curve, reach in curves:
                 lines.append(f"| {model} | {label} | " + " | ".join(
-                    f"{curve[k]:.3g}" for k in TRIAL_CHECKPOINTS) + f" | {reach} |")
+                    f"{curve[k]:.3g}" if k in curve else "–" for k in TRIAL_CHECKPOINTS)
+                    + f" | {'not reached' if reach is None else reach} |")
     lines += ["", "Floors (medians over seeds):", "", "| model | check | value | limit | met |",
               "|---|---|---|---|---|"]
     for model, s in summary.items():
+        for name, w in s.get("warm", {}).items():
+            r = w["reach_trials"]
+            lines.append(f"| {model} | {name}: trials to reach cold@30 | "
+                         f"{'not reached' if r is None else r} | < 30 | "
+                         f"{'yes' if r is not None and r < TRIALS else '**no**'} |")
+        if "adaptive_curve" not in s:
+            continue
         reach = s["adaptive_reach_executions"]
         frac = float("inf") if reach is None else reach / (TRIALS * EXECUTIONS)
         lines.append(f"| {model} | adaptive executions to reach fixed 30×10 / 300 | "
@@ -313,11 +349,6 @@ def markdown(summary: dict[str, Any], seeds: list[int], seconds: float) -> str:
                      f"{'yes' if s['adaptive_over_tpe'] <= 0.5 else '**no**'} |")
         lines.append(f"| {model} | gp-bo fixed / optuna-cmaes (SSE) | {s['gp_over_cmaes']:.3f} "
                      f"| – | – |")
-        if "warm_curve" in s:
-            r = s["warm_reach_trials"]
-            lines.append(f"| {model} | warm-start trials to reach cold@30 | "
-                         f"{'> 30' if r is None else r} | < 30 | "
-                         f"{'yes' if r is not None and r < TRIALS else '**no**'} |")
     lines += ["", f"Total run time {seconds:.0f} s."]
     return "\n".join(lines) + "\n"
 
@@ -329,13 +360,16 @@ def main(argv: list[str] | None = None) -> None:
                         "the others")
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--base-seed", type=int, default=0)
+    parser.add_argument("--warm-only", action="store_true",
+                        help="gp-bo fixed and the warm-start variants alone (no adaptive, "
+                        "random or Optuna)")
     args = parser.parse_args(argv)
     seeds = list(range(args.seeds))
     models = [SensorModel.parse(m).value for m in args.models.split(",") if m.strip()]
     start = time.perf_counter()
     raw, source = [], None
     for m in models:
-        res, fixed = bench_model(m, seeds, args.base_seed, source)
+        res, fixed = bench_model(m, seeds, args.base_seed, source, args.warm_only)
         raw.append(res)
         source = source or fixed
     seconds = time.perf_counter() - start
