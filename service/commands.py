@@ -300,6 +300,9 @@ def demo(
     ] = 30,
     model: Annotated[str, typer.Option(help="sim sensor model: DN, DNR or DNRC")] = "DNRC",
     seed: Annotated[int, typer.Option(help="seed of the APE campaign (SSE: seed + 1)")] = 0,
+    replicates: Annotated[int, typer.Option(
+        help="campaigns per side (seeds seed + 2i and seed + 2i + 1); the verdict rests on "
+        "all of them, separating tuning luck from validation noise", min=1, max=10)] = 3,
     http: Annotated[
         str, typer.Option(help="HTTP address of the embedded server (port 0: any free one)")
     ] = "127.0.0.1:0",
@@ -340,7 +343,8 @@ def demo(
                             format="%(name)s %(levelname)s %(message)s")
     options = DemoOptions(
         db_url=db, data_dir=data_dir, budget=budget, executions=executions,
-        parallel_trials=parallel, validate=validate, model=model, seed=seed, http=http, out=out,
+        parallel_trials=parallel, validate=validate, model=model, seed=seed,
+        replicates=replicates, http=http, out=out,
         browser=browser, serve=serve,
     )
     try:

@@ -68,6 +68,9 @@ class DemoOptions:
     serve: bool | None = None  # None: keep serving iff a browser was opened
     timeout: float = 900.0
     margin: float = 0.10
+    #: campaigns per side (APE seeds seed, seed + 2, ...; SSE seed + 1, seed + 3, ...): the
+    #: verdict rests on all of them (``report.replicate_verdict``); 1: one campaign per side
+    replicates: int = 3
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -294,52 +297,67 @@ def _run(
         "budget": options.budget, "executions_per_trial": options.executions,
         "parallel_trials": options.parallel_trials,
     }
-    ape = api.post("/api/campaigns", {**spec, "name": "demo: tuned by APE", "objective": "ape",
-                                      "seed": options.seed})
-    sse = api.post("/api/campaigns", {**spec, "name": "demo: tuned by SSE", "objective": "sse",
-                                      "seed": options.seed + 1})
-    ids = {"ape": ape["id"], "sse": sse["id"]}
+    k = options.replicates
+    # runs[side][i]: the i-th campaign of a side; APE seeds are even offsets, SSE odd ones, so
+    # replicate 1 is the single-pair demo of before.
+    runs: dict[str, list[int]] = {"ape": [], "sse": []}
+    for i in range(k):
+        for side, offset in (("ape", 0), ("sse", 1)):
+            tag = f" ({i + 1}/{k})" if k > 1 else ""
+            c = api.post("/api/campaigns", {**spec, "name": f"demo: tuned by {side.upper()}{tag}",
+                                            "objective": side,
+                                            "seed": options.seed + 2 * i + offset})
+            runs[side].append(c["id"])
+    ids = {side: r[0] for side, r in runs.items()}
     compare_url = f"{server.url}/compare?a={ids['ape']}&b={ids['sse']}"
-    console.print(f"campaigns #{ids['ape']} (APE) and #{ids['sse']} (SSE) started; watch them "
-                  f"live at\n  [bold]{compare_url}[/]")
+    console.print(f"campaigns {', '.join(f'#{i}' for i in runs['ape'])} (APE) and "
+                  f"{', '.join(f'#{i}' for i in runs['sse'])} (SSE) started; watch the first "
+                  f"pair live at\n  [bold]{compare_url}[/]")
     want_browser = options.browser if options.browser is not None else (
         desktop_browser_available())
     opened = bool(want_browser) and webbrowser.open(compare_url)
 
     columns = (TextColumn("[bold]{task.description:<22}"), BarColumn(), MofNCompleteColumn(),
                TimeElapsedColumn(), TextColumn("{task.fields[note]}"))
-    validated: dict[str, bool] = {}
+    validated: dict[int, bool] = {}
+    sse: dict[int, list[float]] = {}
     with Progress(*columns, console=console, transient=False) as bars:
-        tune = {k: bars.add_task(f"tune by {k.upper()} #{i}", total=options.budget, note="")
-                for k, i in ids.items()}
-        # Not started: their clocks run from the validation request, not from the start.
-        check = {k: bars.add_task(f"validate {k.upper()} best", total=options.validate,
-                                  note="waits for its campaign", start=False) for k in ids}
+        tune = {side: bars.add_task(f"tune by {side.upper()} ×{k}", total=options.budget * k,
+                                    note="") for side in runs}
+        # Not started: their clocks run from the first validation request, not from the start.
+        check = {side: bars.add_task(f"validate {side.upper()} best ×{k}",
+                                     total=options.validate * k, note="waits for its campaigns",
+                                     start=False) for side in runs}
         deadline = time.monotonic() + options.timeout
         while not stop.is_set():
             agents.check()
-            done = 0
-            for k, cid in ids.items():
-                c = api.get(f"/api/campaigns/{cid}")
-                p = c["progress"]
-                best = c["best"]
-                note = c["status"] if best is None else (
-                    f"best {k.upper()} {best['value']:.4g} {report.unit(k)}")
-                bars.update(tune[k], completed=p["trials_completed"], note=note)
-                if c["status"] in ("failed", "cancelled"):
-                    raise DemoError(f"campaign {cid} {c['status']}: {c.get('error') or ''}")
-                if c["status"] == "completed" and not validated.get(k):
-                    api.post(f"/api/campaigns/{cid}/validate", {"executions": options.validate})
-                    validated[k] = True
-                    bars.start_task(check[k])
-                if validated.get(k):
-                    v = api.get(f"/api/campaigns/{cid}/validation")
-                    mean = v["sse_mean"]
-                    bars.update(check[k], completed=v["executions_recorded"],
-                                note=v["status"] if mean is None else (
-                                    f"SSE {mean:.4g} {report.UNITS['sse']}"))
-                    done += v["status"] == "completed"
-            if done == len(ids):
+            for side, cids in runs.items():
+                trials, vexec, vdone, bests = 0, 0, 0, []
+                for cid in cids:
+                    c = api.get(f"/api/campaigns/{cid}")
+                    trials += c["progress"]["trials_completed"]
+                    if c["best"] is not None:
+                        bests.append(c["best"]["value"])
+                    if c["status"] in ("failed", "cancelled"):
+                        raise DemoError(f"campaign {cid} {c['status']}: {c.get('error') or ''}")
+                    if c["status"] == "completed" and not validated.get(cid):
+                        api.post(f"/api/campaigns/{cid}/validate",
+                                 {"executions": options.validate})
+                        validated[cid] = True
+                        bars.start_task(check[side])
+                    if validated.get(cid):
+                        v = api.get(f"/api/campaigns/{cid}/validation")
+                        vexec += v["executions_recorded"]
+                        if v["status"] == "completed":
+                            vdone += 1
+                            sse[cid] = [x for x in v["sse"] if x is not None]
+                bars.update(tune[side], completed=trials, note="" if not bests else (
+                    f"best {side.upper()} {min(bests):.4g} {report.unit(side)}"))
+                means = [float(sum(sse[c]) / len(sse[c])) for c in cids if sse.get(c)]
+                bars.update(check[side], completed=vexec, note=f"{vdone}/{k} done" + (
+                    f", SSE {min(means):.4g}..{max(means):.4g} {report.UNITS['sse']}"
+                    if means else ""))
+            if len(sse) == 2 * k:
                 break
             if time.monotonic() > deadline:
                 raise DemoError(f"the demo did not finish within {options.timeout:.0f} s")
@@ -348,18 +366,49 @@ def _run(
         return None
 
     data = api.get("/api/compare", a=ids["ape"], b=ids["sse"], margin=options.margin)
+    if k > 1:
+        add_replicates(data, [sse[c] for c in runs["ape"]], [sse[c] for c in runs["sse"]],
+                       runs, options.margin)
     path = options.out
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(report.render("compare.html", data, standalone=True))
-    v = data["verdict"]
+    v = data["replicates"] if k > 1 else data["verdict"]
     elapsed = time.monotonic() - started
     out.print(f"\n[bold]Verdict: {v['headline']}[/]\n{v['detail']}")
-    out.print(data["display"]["verdict.scope"])
+    out.print(data["display"]["replicates.scope" if k > 1 else "verdict.scope"])
     out.print(f"\nTrials used: APE {data['display']['a.progress.trials']}, SSE "
               f"{data['display']['b.progress.trials']}; validation {options.validate} "
               f"executions each; {elapsed:.0f} s.")
     out.print(f"report written to [bold]{path}[/] (self-contained HTML)")
+    data["campaigns"] = runs
     data["browser_opened"] = opened
     data["compare_url"] = compare_url
     data["seconds"] = elapsed
     return data
+
+
+def add_replicates(data: dict[str, Any], ape: list[list[float]], sse: list[list[float]],
+                   runs: dict[str, list[int]], margin: float) -> None:
+    """Put the verdict of all replicate campaigns into a comparison's data (``/api/compare``
+    of the first pair), for its page and the demo's output; the first pair's own verdict
+    stays, labelled as one pairing."""
+    from service import report
+
+    r = report.replicate_verdict(ape, sse, margin=margin, label_a="APE-tuned",
+                                 label_b="SSE-tuned")
+    data["replicates"] = {
+        "outcome": r.outcome, "headline": r.headline, "detail": r.detail, "margin": r.margin,
+        "replicates": list(r.replicates), "mean_a": r.mean_a, "mean_b": r.mean_b,
+        "diff_ci95": list(r.diff_ci95), "luck": [r.luck_a, r.luck_b],
+        "noise": [r.noise_a, r.noise_b], "pairings": r.pairings, "campaigns": runs,
+    }
+    data["display"].update({
+        "replicates.headline": r.headline, "replicates.detail": r.detail,
+        "replicates.outcome": r.outcome,
+        "replicates.scope": (
+            f"This verdict rests on {r.replicates[0]} campaigns per side (APE "
+            f"#{', #'.join(map(str, runs['ape']))}; SSE #{', #'.join(map(str, runs['sse']))}, "
+            "each with its own seed, on the same agents). The pair below is the first of "
+            "them; its own verdict rests on one run per side."),
+    })
+    data["flags"]["has_replicates"] = True

@@ -944,6 +944,8 @@ def _build_campaign_report(
     display.update(_validation_display(validation))
     display["updated"] = datetime.now(UTC).strftime("%H:%M:%S")
     display["importance.method"] = IMPORTANCE_METHOD
+    outcome_display, outcome_flags = outcome(view)
+    display.update(outcome_display)
 
     figures: dict[str, Any] = {"convergence": convergence_figure(c, completed)}
     if an is not None:
@@ -977,9 +979,16 @@ def _build_campaign_report(
             validation is None or validation.status in ("cancelled", "failed")),
         "cancelled": c.status == "cancelled", "failed": c.status == "failed",
         "has_error": bool(c.error),
+        **outcome_flags,
     }
     return json_safe({
         "kind": "campaign",
+        "baseline": None if view.baseline is None else {
+            "trial_id": view.baseline.trial_id, "seq": view.baseline.seq,
+            "params": view.baseline.params, "metrics": view.baseline.metrics,
+            "improvement": view.improvement,
+        },
+        "stop_reason": c.stop_reason,
         "campaign": _campaign_raw(view),
         "best": None if best is None else {
             "trial_id": best.trial_id, "seq": best.seq, "theta": best.theta,
@@ -1003,6 +1012,153 @@ def _build_campaign_report(
         },
         "generated_at": datetime.now(UTC),
     })
+
+
+def outcome(view: CampaignView) -> tuple[dict[str, str], dict[str, bool]]:
+    """What the campaign page says of the baseline and of why the campaign stopped.
+
+    Display keys ``baseline.*`` (the baseline's trial means and the choice against them: APE
+    always, SSE when the agents reported ground truth, each ``baseline → best: factor×
+    lower/higher``, units from the metrics registry) and ``stop.reason`` (budget, stopping rule
+    with its numbers as the engine stored them, cancelled, failed, or still running); flags
+    ``has_baseline``, ``baseline_pending`` (named but not run yet), ``baseline_has_sse``,
+    ``stopped_early``.
+    """
+    c, p, best, base = view.campaign, view.progress, view.best, view.baseline
+    display: dict[str, str] = {}
+    lines: dict[str, str] = {}
+    for key in ("ape", "sse"):
+        b = None if base is None else _finite(base.metrics.get(key))
+        x = None if best is None else _finite(best.metrics.get(key))
+        display[f"baseline.{key}"] = DASH if b is None else f"{fmt(b)} {UNITS[key]}"
+        if b is None or x is None or x <= 0 or b <= 0:
+            lines[key] = DASH
+            continue
+        factor = b / x
+        change = (f"{factor:.3g}× lower" if factor > 1 else "no change" if factor == 1
+                  else f"{1 / factor:.3g}× HIGHER (worse)")
+        lines[key] = f"{fmt(b)} → {fmt(x)} {UNITS[key]}: {change} ({fmt_pct(x / b - 1)})"
+    display["improvement.ape"], display["improvement.sse"] = lines["ape"], lines["sse"]
+    display["baseline.seq"] = DASH if base is None else str(base.seq)
+    display["baseline.note"] = "" if base is None or best is None else (
+        "No trial beat the baseline: it is still the best, so the robot's current parameters "
+        "stand." if best.trial_id == base.trial_id else
+        f"Best trial {best.seq} against the baseline (trial {base.seq}), trial means of their "
+        "executions; > 1× lower is better.")
+    # The baseline runs on top of the budget: it is not one of the budget's trials.
+    done = f"{p.trials_completed - (base is not None)} of {c.budget} trials"
+    if c.status == "cancelled":
+        reason = f"Cancelled after {done} ({p.executions_recorded} executions recorded)."
+    elif c.status == "failed":
+        reason = f"Failed after {done}: {c.error or 'no error recorded'}."
+    elif c.status in ACTIVE_STATUSES:
+        reason = f"Still running: {done} so far."
+    elif c.stop_reason:
+        reason = f"Stopped early by the stopping rule: {c.stop_reason}."
+    else:
+        reason = (f"Ran its whole budget: {done} ({p.executions_recorded} executions"
+                  f"{', baseline trial on top' if c.baseline is not None else ''}).")
+    display["stop.reason"] = reason
+    flags = {
+        "has_baseline": base is not None,
+        "baseline_pending": c.baseline is not None and base is None,
+        "baseline_has_sse": base is not None and _finite(base.metrics.get("sse")) is not None,
+        "stopped_early": bool(c.stop_reason) and c.status not in ACTIVE_STATUSES,
+    }
+    return display, flags
+
+
+@dataclass(frozen=True)
+class ReplicateVerdict:
+    """Outcome of :func:`replicate_verdict` (outcomes as :class:`Verdict`'s), with the spread
+    it separates: ``luck_*`` the SD between one side's campaigns that validation noise does not
+    explain (tuning luck), ``noise_*`` the SE of one validation mean (validation noise), both
+    in SSE units; ``pairings`` counts the single-campaign verdicts of every A × B pairing."""
+
+    outcome: str
+    headline: str
+    detail: str
+    margin: float
+    replicates: tuple[int, int]
+    mean_a: float
+    mean_b: float
+    diff_ci95: tuple[float, float]
+    luck_a: float
+    luck_b: float
+    noise_a: float
+    noise_b: float
+    pairings: dict[str, int]
+
+
+def replicate_verdict(
+    a: Sequence[Sequence[float]],
+    b: Sequence[Sequence[float]],
+    *,
+    margin: float = DEFAULT_MARGIN,
+    label_a: str = "A",
+    label_b: str = "B",
+) -> ReplicateVerdict:
+    """Is A as good as B, from several campaigns per side (each a list of per-execution
+    validation SSE)? The unit of evidence is a campaign, not an execution.
+
+    Each campaign's validation mean m_i; the sides' means M_A, M_B (mean over campaigns); the
+    rule of :func:`verdict` on Welch's 95% interval of M_A - M_B computed from the spread of
+    the m_i *between campaigns* (which holds tuning luck and validation noise), margin
+    δ = margin · M_B. Tuning luck is the between-campaign SD beyond what the validations'
+    own standard errors explain: sqrt(max(0, var(m_i) - mean(se_i²))). Needs at least two
+    campaigns per side, each with at least two SSE values (ValueError otherwise).
+    """
+    if len(a) < 2 or len(b) < 2 or any(len(x) < 2 for x in (*a, *b)):
+        raise ValueError("a replicate verdict needs at least 2 validated campaigns per side, "
+                         "each with at least 2 SSE values")
+    u = UNITS["sse"]
+    pct = f"{100 * margin:g} %"
+
+    def side(runs: Sequence[Sequence[float]]) -> tuple[np.ndarray, float, float]:
+        means = np.array([float(np.mean(r)) for r in runs])
+        se2 = np.array([float(np.var(r, ddof=1)) / len(r) for r in runs])
+        luck = math.sqrt(max(0.0, float(np.var(means, ddof=1)) - float(np.mean(se2))))
+        return means, luck, math.sqrt(float(np.mean(se2)))
+
+    ma, luck_a, noise_a = side(a)
+    mb, luck_b, noise_b = side(b)
+    _diff, lo, hi, _df, _p = welch(ma, mb)
+    mean_a, mean_b = float(ma.mean()), float(mb.mean())
+    delta = margin * mean_b
+    pairings = {k: 0 for k in ("better", "as_good", "worse", "inconclusive")}
+    for x in a:
+        for y in b:
+            pairings[verdict(x, y, margin=margin).outcome] += 1
+    n = f"{len(a)} campaigns of {label_a} and {len(b)} of {label_b}"
+    if hi < 0:
+        outcome, headline = "better", f"{label_a} is better than {label_b} ({n})"
+    elif hi <= delta:
+        outcome, headline = "as_good", f"{label_a} is as good as {label_b} ({n})"
+    elif lo > delta:
+        outcome, headline = "worse", f"{label_a} is worse than {label_b} ({n})"
+    else:
+        outcome, headline = ("inconclusive", f"No difference beyond tuning luck between "
+                             f"{label_a} and {label_b} ({n})")
+    luck = max(luck_a, luck_b)
+    noise = max(noise_a, noise_b)
+    single = ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in pairings.items() if v)
+    detail = (
+        f"Mean validation SSE over campaigns: {label_a} {fmt(mean_a, 3)} {u} (campaigns "
+        f"{', '.join(fmt(m, 3) for m in ma)}), {label_b} {fmt(mean_b, 3)} {u} (campaigns "
+        f"{', '.join(fmt(m, 3) for m in mb)}). 95 % Welch interval of the difference, from the "
+        f"spread between campaigns: {fmt(lo, 3)} .. {fmt(hi, 3)} {u}; margin +{fmt(delta, 3)} "
+        f"{u} ({pct} of {label_b}'s mean). Tuning luck (SD between one side's campaigns beyond "
+        f"validation noise): {label_a} {fmt(luck_a, 3)}, {label_b} {fmt(luck_b, 3)} {u}; "
+        f"validation noise (SE of one validation mean): {fmt(noise_a, 3)}, {fmt(noise_b, 3)} "
+        f"{u}. " + (
+            f"Tuning luck is {luck / noise:.1f}× the validation noise: which campaign ran "
+            "matters more than how long it was validated, so one campaign per side can flip "
+            "the verdict. " if noise > 0 and luck > noise else
+            "Validation noise is as large as tuning luck: longer validations narrow the "
+            "verdict. ") +
+        f"One campaign per side, every pairing: {single} (of {len(a) * len(b)}).")
+    return ReplicateVerdict(outcome, headline, detail, margin, (len(a), len(b)), mean_a,
+                            mean_b, (lo, hi), luck_a, luck_b, noise_a, noise_b, pairings)
 
 
 def _campaign_raw(view: CampaignView) -> dict[str, Any]:

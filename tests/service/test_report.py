@@ -7,6 +7,7 @@ self-contained file written from a database and from a running server.
 
 from __future__ import annotations
 
+import html
 import json
 import re
 import socket
@@ -79,6 +80,34 @@ def test_verdict_wide_interval_is_inconclusive_and_missing_data_pending() -> Non
     assert report.verdict([1.0], [1.0, 2.0]).outcome == "pending"
     same = report.verdict([1.0, 1.0], [1.0, 1.0])  # zero variance: d = 0, no interval width
     assert same.outcome == "as_good" and same.diff == 0
+
+
+def test_replicate_verdict_uses_the_spread_between_campaigns() -> None:
+    rng = np.random.default_rng(2)
+
+    def runs(means: list[float]) -> list[list[float]]:  # 30 executions each, SE ≈ 0.0036
+        return [list(m + 0.02 * rng.standard_normal(30)) for m in means]
+
+    # Tuning luck (campaign means 0.8..1.3) dwarfs validation noise: each pairing alone
+    # gives a firm verdict, and they disagree, while all six together cannot tell the sides.
+    lucky = report.replicate_verdict(runs([0.8, 1.0, 1.3]), runs([0.9, 1.2, 1.0]),
+                                     label_a="APE", label_b="SSE")
+    assert lucky.outcome == "inconclusive" and "tuning luck" in lucky.headline
+    assert lucky.luck_a > 10 * lucky.noise_a and lucky.luck_b > 10 * lucky.noise_b
+    assert lucky.pairings["better"] >= 1 and lucky.pairings["worse"] >= 1
+    assert sum(lucky.pairings.values()) == 9 and "flip" in lucky.detail
+    assert lucky.replicates == (3, 3) and "APE" in lucky.detail and "(m/s)²" in lucky.detail
+    # Replicates that agree give the verdict the pairs give.
+    firm = report.replicate_verdict(runs([0.50, 0.52, 0.51]), runs([1.0, 1.02, 0.99]))
+    assert firm.outcome == "better" and firm.pairings == {
+        "better": 9, "as_good": 0, "worse": 0, "inconclusive": 0}
+    assert report.replicate_verdict(runs([1.3, 1.31]), runs([1.0, 1.01])).outcome == "worse"
+    same = report.replicate_verdict(runs([1.0, 1.001, 0.999]), runs([1.0, 1.0005, 0.9995]))
+    assert same.outcome == "as_good" and same.luck_a < same.noise_a  # spread ≈ validation noise
+    with pytest.raises(ValueError, match="at least 2"):
+        report.replicate_verdict(runs([1.0]), runs([1.0, 1.1]))
+    with pytest.raises(ValueError, match="at least 2"):
+        report.replicate_verdict([[1.0], [1.0]], runs([1.0, 1.1]))
 
 
 def test_fmt_and_json_safe() -> None:
@@ -513,3 +542,55 @@ def test_parameter_views_are_served_apart_from_the_page(engine: Engine,
     assert "(m/s)² + (rad/s)²" in dims[-1]["label"]
     assert client.get(f"/api/campaigns/{filled['empty']}/parameters").json()["figures"] == {}
     assert client.get("/api/campaigns/99999/parameters").status_code == 404
+
+
+@pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)
+def test_campaign_page_states_the_baseline_and_why_it_stopped(
+    engine: Engine, sim_agent: Robot, run_execution: RunExecution
+) -> None:
+    engine.agent_seen(*seen(sim_agent))
+    base = engine.create_campaign(_spec(name="base", budget=4, parallel_trials=1, baseline={
+        "theta_1": 0.9, "theta_2": -0.9, "theta_3": 0.9})).campaign.id
+    pending = report.campaign_report(engine, base)
+    assert pending["flags"]["baseline_pending"] and not pending["flags"]["has_baseline"]
+    assert pending["display"]["stop.reason"] == "Still running: 0 of 4 trials so far."
+    _drive(engine, sim_agent, run_execution, base)
+    early = engine.create_campaign(_spec(name="early", strategy="gp-bo", budget=30,
+                                         executions_per_trial=1, parallel_trials=1,
+                                         stop={"ei_fraction": 0.9, "patience": 1})).campaign.id
+    _drive(engine, sim_agent, run_execution, early)
+    cancelled = engine.create_campaign(_spec(name="gone")).campaign.id
+    _drive(engine, sim_agent, run_execution, cancelled, max_jobs=1)
+    engine.cancel_campaign(cancelled)
+
+    data = report.campaign_report(engine, base)
+    view = engine.get_campaign(base)
+    b, x = view.baseline.metrics, view.best.metrics  # type: ignore[union-attr]
+    assert data["flags"]["has_baseline"] and data["flags"]["baseline_has_sse"]
+    assert data["baseline"]["improvement"]["ape"] == pytest.approx(b["ape"] / x["ape"])
+    ape = data["display"]["improvement.ape"]
+    assert ape.startswith(f"{report.fmt(b['ape'])} → {report.fmt(x['ape'])} "
+                          f"{report.UNITS['ape']}: ")
+    assert f"{b['ape'] / x['ape']:.3g}× lower" in ape  # θ far from 0 is worse on the sim
+    sse = data["display"]["improvement.sse"]
+    assert f"{report.UNITS['sse']}: " in sse and "× lower" in sse
+    assert data["display"]["stop.reason"] == (
+        "Ran its whole budget: 4 of 4 trials (15 executions, baseline trial on top).")
+    stop = report.campaign_report(engine, early)
+    assert stop["flags"]["stopped_early"] and not stop["flags"]["has_baseline"]
+    reason = engine.get_campaign(early).campaign.stop_reason
+    assert stop["display"]["stop.reason"] == f"Stopped early by the stopping rule: {reason}."
+    assert "below 0.9" in reason and "for 1 proposals" in reason  # type: ignore[operator]
+    gone = report.campaign_report(engine, cancelled)["display"]["stop.reason"]
+    assert gone.startswith("Cancelled after ") and "of 6 trials" in gone
+
+    app = create_app(engine=engine, start_engine=False)
+    with TestClient(app) as c:
+        page = c.get(f"/campaigns/{base}").text
+        assert 'data-testid="baseline"' in page and "APE, baseline → best" in page
+        assert html.escape(ape) in page and html.escape(sse) in page
+        assert "Ran its whole budget: 4 of 4 trials" in page
+        page = c.get(f"/campaigns/{early}").text
+        assert html.escape(f"Stopped early by the stopping rule: {reason}.") in page
+        assert 'data-show-if="has_baseline" hidden data-testid="baseline"' in page
+        assert "Cancelled after " in c.get(f"/campaigns/{cancelled}").text
