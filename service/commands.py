@@ -292,12 +292,12 @@ def demo(
     data_dir: Annotated[
         Path, typer.Option(help="folder of the demo's database and agent logs (kept)")
     ] = Path("demo-data"),
-    budget: Annotated[int, typer.Option(help="trials per campaign", min=2)] = 24,
-    executions: Annotated[int, typer.Option(help="executions per trial", min=1)] = 5,
+    budget: Annotated[int, typer.Option(help="trials per campaign", min=2)] = 20,
+    executions: Annotated[int, typer.Option(help="executions per trial", min=1)] = 3,
     parallel: Annotated[int, typer.Option(help="trials in flight per campaign", min=1)] = 2,
     validate: Annotated[
         int, typer.Option(help="validation executions of each best θ", min=2)
-    ] = 30,
+    ] = 20,
     model: Annotated[str, typer.Option(help="sim sensor model: DN, DNR or DNRC")] = "DNRC",
     seed: Annotated[int, typer.Option(help="seed of the APE campaign (SSE: seed + 1)")] = 0,
     replicates: Annotated[int, typer.Option(
@@ -321,7 +321,7 @@ def demo(
     ] = None,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="server logs")] = False,
 ) -> None:
-    """Tune sim/DNR+C by APE and by SSE at once, validate both, and compare them.
+    """Tune sim/DNR+C by APE and by SSE at once (3 campaigns each), validate, and compare.
 
     An embedded server and two simulated agents (with ground truth); both best θ are run
     again with ground truth and the verdict says whether the APE-tuned parameters are as good

@@ -6,9 +6,13 @@
 2. An embedded server (``service.server.EmbeddedServer``: HTTP + Zenoh + engine) starts on a
    SQLite database in ``./demo-data/`` (or ``--db``); the agents connect to it over Zenoh. The
    database and the agents' logs stay there, and the last line says so.
-3. Two campaigns start at once through the REST API: one tuned by APE (no ground truth used),
-   one by SSE (ground truth). When each finishes, its best θ is validated with M fresh
-   executions on the agents (``POST /api/campaigns/{id}/validate``).
+3. Campaigns start at once through the REST API, ``replicates`` (3) per side: tuned by APE
+   (no ground truth used) and by SSE (ground truth), each with its own seed. When each
+   finishes, its best θ is validated with M fresh executions on the agents
+   (``POST /api/campaigns/{id}/validate``). The verdict rests on all of them
+   (``service.report.replicate_verdict``: the spread between one side's campaigns is tuning
+   luck, a validation's standard error is validation noise); the comparison file shows it
+   above the first pair, whose own verdict rests on one run per side.
 4. Progress shows as rich progress bars on stderr; the comparison page (live) is printed and,
    when a desktop browser is available, opened.
 5. At the end the verdict and the path of the comparison, written as one self-contained HTML
@@ -49,15 +53,17 @@ class DemoError(RuntimeError):
 
 @dataclass
 class DemoOptions:
-    """Sizes chosen so that the default demo finishes in about 1.5 minutes on 2 cores."""
+    """Sizes: 3 campaigns per side of 20 trials × 3 executions and 20 validation executions
+    each, 480 executions in all. The single-pair demo (24 × 5, 30 validation: 300) took about
+    1.5 minutes on 2 idle cores; at that rate this is about 2.4 minutes (docs/BENCHMARKS.md)."""
 
     db_url: str | None = None
     #: the database (unless ``db_url``) and the agents' logs; kept after the demo
     data_dir: Path = Path("demo-data")
-    budget: int = 24
-    executions: int = 5
+    budget: int = 20
+    executions: int = 3
     parallel_trials: int = 2
-    validate: int = 30
+    validate: int = 20
     model: str = "DNRC"
     strategy: str = "gp-bo"
     seed: int = 0
@@ -223,9 +229,10 @@ def run_demo(options: DemoOptions, console: Console | None = None,
     )
     token = settings.api_token.get_secret_value() if settings.api_token else None
 
-    console.print(f"[bold]APE Tuner demo[/]: two campaigns on sim/{options.model} at once, one "
-                  "tuned by APE (approximate posterior error, no ground truth), one by SSE "
-                  "(ground truth); then each best θ is validated with ground truth.")
+    console.print(f"[bold]APE Tuner demo[/]: {2 * options.replicates} campaigns on "
+                  f"sim/{options.model} at once, {options.replicates} tuned by APE (approximate "
+                  f"posterior error, no ground truth), {options.replicates} by SSE (ground "
+                  "truth); then each best θ is validated with ground truth.")
     console.print(f"database {db_url}; agent logs in {data_dir}/")
     agents = AgentProcesses(options.agents, endpoint, options.model, data_dir)
     server = EmbeddedServer(settings)
@@ -376,9 +383,9 @@ def _run(
     elapsed = time.monotonic() - started
     out.print(f"\n[bold]Verdict: {v['headline']}[/]\n{v['detail']}")
     out.print(data["display"]["replicates.scope" if k > 1 else "verdict.scope"])
-    out.print(f"\nTrials used: APE {data['display']['a.progress.trials']}, SSE "
-              f"{data['display']['b.progress.trials']}; validation {options.validate} "
-              f"executions each; {elapsed:.0f} s.")
+    out.print(f"\nTrials used by each of the {k} campaign(s) per side: {options.budget} × "
+              f"{options.executions} executions; validation {options.validate} executions "
+              f"each; {elapsed:.0f} s.")
     out.print(f"report written to [bold]{path}[/] (self-contained HTML)")
     data["campaigns"] = runs
     data["browser_opened"] = opened

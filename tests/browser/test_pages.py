@@ -641,3 +641,32 @@ def test_parameter_views_draw_when_opened(site: Site, page: Page, shots: Path) -
     page.page.locator('[data-testid="params-views"]').scroll_into_view_if_needed()
     page.shot(shots / "campaign-1000-parameters.png")
     assert page.errors == []
+
+
+def test_campaign_page_states_the_baseline_and_why_it_stopped(site: Site, page: Page,
+                                                              shots: Path) -> None:
+    """A campaign that names a baseline shows the choice against it, with units; every
+    finished campaign says why it stopped, as REST has it."""
+    from tests.browser.conftest import _spec
+
+    cid = site.engine.create_campaign(_spec(
+        name="with a baseline", budget=4, parallel_trials=1,
+        baseline={"theta_1": 0.9, "theta_2": -0.9, "theta_3": 0.9})).campaign.id
+    site.drive(cid)
+    c = api(site, f"/api/campaigns/{cid}")
+    assert c["status"] == "completed" and c["stop_reason"] is None
+    page.open(f"{site.url}/campaigns/{cid}")
+    page.shot(shots / "campaign-baseline.png")
+    assert page.page.locator('[data-testid="baseline"]').is_visible()
+    assert page.text("stop-reason") == "Ran its whole budget: 4 of 4 trials (15 executions, " \
+        "baseline trial on top)."
+    for key in ("ape", "sse"):
+        b, x = c["baseline"]["metrics"][key], c["best"]["metrics"][key]
+        shown = page.text(f"improvement-{key}")
+        assert shown.startswith(f"{report.fmt(b)} → {report.fmt(x)} {report.UNITS[key]}: ")
+        assert number(shown.split(": ")[1]) == pytest.approx(
+            c["improvement"][key], rel=5e-3), shown
+    page.open(f"{site.url}/campaigns/{site.ids['cancelled']}")
+    assert page.text("stop-reason").startswith("Cancelled after ")
+    assert not page.page.locator('[data-testid="baseline"]').is_visible()
+    assert page.errors == []
