@@ -230,7 +230,9 @@ class CampaignSpec(BaseModel):
         default=None,
         description="executions policy: {'policy': 'fixed'} (executions_per_trial each) or "
         "{'policy': 'adaptive', 'min': 2, 'max': executions_per_trial}: a trial gets more "
-        "executions only while it could still be the best (tuner.executions)",
+        "executions only while it could still be the best (tuner.executions); 'min' may be 1, "
+        "and 'race': 'decided' also stops a trial once it is better than the best beyond both "
+        "intervals",
     )
     stop: dict[str, Any] | None = Field(
         default=None,

@@ -1,7 +1,7 @@
 """How many executions a trial gets: a fixed number, or adaptively by racing.
 
 A campaign's ``executions`` option is ``{"policy": "fixed", "n": 10}`` (every trial gets ``n``;
-the default) or ``{"policy": "adaptive", "min": 2, "max": 10, "z": 1.0}``.
+the default) or ``{"policy": "adaptive", "min": 2, "max": 10, "z": 1.0, "race": "worse"}``.
 
 Adaptive rule (racing on the objective's confidence bound, in model space, lower is better):
 a trial starts with ``min`` executions. After each stage let ``m`` be its model value (the
@@ -14,9 +14,15 @@ gets more executions, doubling its count up to ``max`` (2 → 4 → 8 → 10), w
 
     m - z·se  <  m_b + z·se_b        (its optimistic bound beats the incumbent's pessimistic one)
 
-i.e. while it could still be the best. It stops early only when it is worse than the
-incumbent beyond both intervals; a trial that looks better than the incumbent always runs to
-``max``, so a campaign's choice rests on ``max`` executions. With no incumbent yet (the first
+i.e. while it could still be the best. With ``race: "worse"`` (the default) it stops early
+only when it is worse than the incumbent beyond both intervals; a trial that looks better
+than the incumbent always runs to ``max``, so a campaign's choice rests on ``max``
+executions. With ``race: "decided"`` it also stops once it is better beyond both intervals
+(``m + z·se < m_b - z·se_b``): its rank against the incumbent is settled, so further
+executions would not change the choice, only sharpen its estimate; a campaign then spends
+its executions on more trials (``benchmarks/bench_adaptive.py``). ``min`` may be 1: a trial
+of one execution has no sample variance, and the campaign's median per-execution variance
+stands in for it. With no incumbent yet (the first
 trial) a trial runs to ``max``. A dropped trial (an execution without observations) stops at
 once: more executions cannot undo the drop.
 """
