@@ -451,7 +451,9 @@ def test_campaign_options_are_refused_clearly(engine: Engine) -> None:
         ("baseline", dict(baseline={"theta_1": 3.0})),
         ("warm_start", dict(warm_start=[999])),
         ("executions", dict(executions={"policy": "adaptive", "min": 2, "max": 10})),
-        ("executions", dict(executions={"policy": "adaptive", "min": 1, "max": 2})),
+        ("executions", dict(executions={"policy": "adaptive", "min": 0, "max": 2})),
+        ("executions", dict(executions={"policy": "adaptive", "min": 1, "max": 2,
+                                        "race": "maybe"})),
         ("executions", dict(executions={"policy": "fixed", "n": 7})),
         ("executions", dict(executions={"policy": "sometimes"})),
         ("stop", dict(stop={"ei_fraction": 0.01, "patience": 5})),  # random has no EI
@@ -510,6 +512,24 @@ def test_adaptive_executions_race_trials_through_the_engine(
     best = final.best
     assert best is not None and next(t for t in trials if t.id == best.trial_id
                                      ).executions_recorded == 6
+
+
+def test_one_execution_trials_race_decided_through_the_engine(
+    engine: Engine, sim_agent: Robot, run_execution: RunExecution
+) -> None:
+    """min 1 (no sample variance: the campaign's median stands in) and race 'decided'."""
+    cid = engine.create_campaign(spec(
+        budget=8, executions_per_trial=8, parallel_trials=1,
+        executions={"policy": "adaptive", "min": 1, "max": 8, "race": "decided"})).campaign.id
+    drive(engine, sim_agent, run_execution, cid)
+    final = engine.get_campaign(cid)
+    assert final.campaign.status == "completed"
+    assert final.campaign.options["executions"]["race"] == "decided"
+    trials = sorted(engine.list_trials(cid), key=lambda t: t.seq)
+    counts = [t.executions_recorded for t in trials]
+    assert len(trials) == 8 and set(counts) <= {1, 2, 4, 8}
+    assert counts[0] == 8 and 1 in counts  # the first has no incumbent; hopeless ones stop at 1
+    assert final.progress.executions_recorded == sum(counts) < 8 * 8
 
 
 def test_extend_trial_refuses_a_shrink_and_ignores_a_repeat(
