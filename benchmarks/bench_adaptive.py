@@ -121,8 +121,8 @@ def bench_model(model: str, seeds: list[int], names: list[str], base_seed: int
         results.append({
             "policy": name, "seed": s, "trials": len(c.records),
             "executions": executions_used(c), "counts": counts,
-            "by_executions": {str(e): val(s, _best_within(c, e)) for e in CHECKPOINTS
-                              if e <= executions_used(c) or e == CHECKPOINTS[0]},
+            # A campaign that ended within E executions chose with at most E: its final choice.
+            "by_executions": {str(e): val(s, _best_within(c, e)) for e in CHECKPOINTS},
             "final": val(s, _best_within(c, executions_used(c))),
         })
     log(f"[{model}] tuned in {tune_s:.0f} s, validated {len(cache)} θ")
@@ -134,14 +134,23 @@ def _median(values: list[float | None]) -> float | None:
     return float(np.median(v)) if len(v) == len(values) and v else None
 
 
+def _at(r: dict[str, Any], e: int) -> float | None:
+    """Validation SSE of a campaign's choice after at most ``e`` executions (its final
+    choice once it has ended within ``e``; None while it had not run ``e`` yet and its
+    checkpoint is missing, as in results of an earlier version of this script)."""
+    if str(e) in r["by_executions"]:
+        return r["by_executions"][str(e)]
+    return r["final"] if r["executions"] <= e else None
+
+
 def summarise(model: dict[str, Any], names: list[str]) -> dict[str, Any]:
     rows = model["results"]
     fixed = [r for r in rows if r["policy"] == TARGET]
-    target = _median([r["by_executions"].get(str(FIXED_EXECUTIONS)) for r in fixed])
+    target = _median([_at(r, FIXED_EXECUTIONS) for r in fixed])
     out: dict[str, Any] = {"target": target, "policies": {}}
     for name in names:
         mine = [r for r in rows if r["policy"] == name]
-        curve = {e: _median([r["by_executions"].get(str(e)) for r in mine]) for e in CHECKPOINTS}
+        curve = {e: _median([_at(r, e) for r in mine]) for e in CHECKPOINTS}
         reach = next((e for e in CHECKPOINTS if curve[e] is not None and target is not None
                       and curve[e] <= target), None)
         out["policies"][name] = {
@@ -157,7 +166,8 @@ def markdown(summaries: dict[str, dict[str, Any]], seeds: list[int], seconds: fl
     unit = "(m/s)² + (rad/s)²"
     lines = [f"gp-bo by APE, median over seeds {seeds} of the best-so-far choice's validation "
              f"SSE ({VALIDATE_EXECUTIONS} fresh executions, {unit}) after E executions "
-             "(every execution counted; – : the policy's campaign had used fewer).", "",
+             "(every execution counted; a campaign that ended within E counts with its final "
+             "choice, as in bench_peers).", "",
              "| model | policy | trials | executions | " + " | ".join(
                  f"E={e}" for e in CHECKPOINTS) + " | reaches fixed 30×10 at |",
              "|---|---|---|---|" + "---|" * len(CHECKPOINTS) + "---|"]
@@ -172,7 +182,7 @@ def markdown(summaries: dict[str, dict[str, Any]], seeds: list[int], seconds: fl
                    f"{reach} ({reach / FIXED_EXECUTIONS:.0%})") + " |")
     lines += ["", "Target (fixed 30×10 median): " + ", ".join(
         f"{m} {s['target']:.3g}" for m, s in summaries.items()), "",
-        f"Total run time {seconds:.0f} s."]
+        f"Total run time {seconds:.0f} s (tuning and validation)."]
     return "\n".join(lines) + "\n"
 
 
@@ -182,6 +192,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--models", default="DN,DNRC")
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--base-seed", type=int, default=0)
+    parser.add_argument("--from-results", type=Path, nargs="+", metavar="JSON",
+                        help="summarise earlier results.json files again instead of running")
     parser.add_argument("--policies", default=",".join(DEFAULT),
                         help=f"comma-separated, of {', '.join(POLICIES)}")
     args = parser.parse_args(argv)
@@ -194,8 +206,14 @@ def main(argv: list[str] | None = None) -> None:
     seeds = list(range(args.seeds))
     models = [SensorModel.parse(m).value for m in args.models.split(",") if m.strip()]
     start = time.perf_counter()
-    raw = [bench_model(m, seeds, names, args.base_seed) for m in models]
-    seconds = time.perf_counter() - start
+    if args.from_results:
+        done = [json.loads(p.read_text()) for p in args.from_results]
+        raw = [m for d in done for m in d["raw"]]
+        seeds, seconds = done[0]["seeds"], sum(d["seconds"] for d in done)
+        names = list(dict.fromkeys(r["policy"] for m in raw for r in m["results"]))
+    else:
+        raw = [bench_model(m, seeds, names, args.base_seed) for m in models]
+        seconds = time.perf_counter() - start
     summaries = {r["model"]: summarise(r, names) for r in raw}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "results.json").write_text(json.dumps(
