@@ -292,12 +292,12 @@ def demo(
     data_dir: Annotated[
         Path, typer.Option(help="folder of the demo's database and agent logs (kept)")
     ] = Path("demo-data"),
-    budget: Annotated[int, typer.Option(help="trials per campaign", min=2)] = 20,
-    executions: Annotated[int, typer.Option(help="executions per trial", min=1)] = 3,
+    budget: Annotated[int, typer.Option(help="trials per campaign", min=2)] = 24,
+    executions: Annotated[int, typer.Option(help="executions per trial", min=1)] = 5,
     parallel: Annotated[int, typer.Option(help="trials in flight per campaign", min=1)] = 2,
     validate: Annotated[
         int, typer.Option(help="validation executions of each best θ", min=2)
-    ] = 20,
+    ] = 30,
     model: Annotated[str, typer.Option(help="sim sensor model: DN, DNR or DNRC")] = "DNRC",
     seed: Annotated[int, typer.Option(help="seed of the APE campaign (SSE: seed + 1)")] = 0,
     replicates: Annotated[int, typer.Option(

@@ -53,17 +53,17 @@ class DemoError(RuntimeError):
 
 @dataclass
 class DemoOptions:
-    """Sizes: 3 campaigns per side of 20 trials × 3 executions and 20 validation executions
-    each, 480 executions in all. The single-pair demo (24 × 5, 30 validation: 300) took about
-    1.5 minutes on 2 idle cores; at that rate this is about 2.4 minutes (docs/BENCHMARKS.md)."""
+    """Sizes: 3 campaigns per side of 24 trials × 5 executions and 30 validation executions
+    each, 900 executions in all. The single-pair demo (300 executions) took 22-27 s on 2
+    quiet cores (docs/BENCHMARKS.md); three times its work is about 80 s at that rate."""
 
     db_url: str | None = None
     #: the database (unless ``db_url``) and the agents' logs; kept after the demo
     data_dir: Path = Path("demo-data")
-    budget: int = 20
-    executions: int = 3
+    budget: int = 24
+    executions: int = 5
     parallel_trials: int = 2
-    validate: int = 20
+    validate: int = 30
     model: str = "DNRC"
     strategy: str = "gp-bo"
     seed: int = 0

@@ -54,7 +54,7 @@ def test_demo_finishes_writes_the_report_and_prints_the_url(tmp_path: Path) -> N
     assert "Verdict:" in html
     assert re.search(r'class="verdict v-(better|as_good|worse|inconclusive)"', html)
     assert not re.search(r"<script[^>]+src=", html), "the report loads a script from elsewhere"
-    assert "20 / 20" in html  # the first pair used its whole budget
+    assert "24 / 24" in html  # the first pair used its whole budget
     assert 'data-testid="replicate-verdict"' in html and "one run per side" in html
     assert html.count('data-testid="a.val-mean"') == 1
     # Last, so that a slow run on a shared machine still checks everything above.
