@@ -83,6 +83,7 @@ def run_campaign(
     warm_start: Sequence[Sequence[float] | np.ndarray] = (),
     stop: StopRule | Mapping[str, Any] | None = None,
     drop_untrusted: bool = False,
+    prior: Sequence[TrialRecord] = (),
     **strategy_options: object,
 ) -> Campaign:
     """Run ``budget`` trials of ``executions`` executions each; ``batch`` θ per ask.
@@ -90,8 +91,9 @@ def run_campaign(
     A batch is run in one ``system.run`` call (vectorised for the simulator); a batch asked
     before earlier results are told is what a service with ``batch`` robots would see.
     ``policy`` (``tuner.executions``; None: ``executions`` each), ``baseline`` (θ),
-    ``warm_start`` (θ list, see ``tuner.campaign.warm_thetas``), ``stop`` and
-    ``drop_untrusted`` are the campaign's options (``tuner.campaign``).
+    ``warm_start`` (θ list, see ``tuner.campaign.warm_thetas``), ``prior`` (earlier
+    campaigns' records for the GP), ``stop`` and ``drop_untrusted`` are the campaign's
+    options (``tuner.campaign``).
     """
     obj = objectives.parse_objective(objective)
     objectives.require_ground_truth(obj, system.has_ground_truth)
@@ -101,7 +103,7 @@ def run_campaign(
         obj.value, strategy, seed, budget, system.space.dim,
         strategy_options=dict(strategy_options),
         executions=policy if policy is not None else executions,
-        baseline=baseline, warm_start=list(warm_start), stop=stop,
+        baseline=baseline, warm_start=list(warm_start), stop=stop, prior=list(prior),
         drop_untrusted=drop_untrusted,
     )
     rng = np.random.default_rng(np.random.SeedSequence([seed, 1]))
