@@ -1,7 +1,7 @@
 """Does the trust verdict find the trials where APE misleads? Evaluated against ground truth.
 
     python benchmarks/bench_trust.py [--vo-trials 12] [--vo-executions 2] [--lo-trials 40]
-                                     [--cache FILE] [--json FILE]
+                                     [--cache FILE] [--json FILE] [--variance-high X]
 
 Studies (seed 0), each with both filter presets (``default``, ``paper``) on the same data:
 
@@ -212,6 +212,8 @@ def main() -> None:
     ap.add_argument("--lo-trials", type=int, default=40)
     ap.add_argument("--cache", type=Path, default=None, help="per-trial rows: read or write")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--variance-high", type=float, default=TrustRule().variance_high,
+                    help="the persistent-error rule's factor (inf: the rule off)")
     args = ap.parse_args()
     start = time.perf_counter()
     if args.cache is not None and args.cache.exists():
@@ -220,7 +222,7 @@ def main() -> None:
         studies = collect(args)
         if args.cache is not None:
             args.cache.write_text(json.dumps(studies))
-    result = evaluate(studies, TrustRule())
+    result = evaluate(studies, TrustRule(variance_high=args.variance_high))
     print("| study | trials | APE misleads | flagged | TP / FP / FN | τ APE all | τ APE sound"
           " | APE pick rank (sound) | SOL / AOL pick rank | ref floor, at floor |")
     print("|---|---|---|---|---|---|---|---|---|---|")
@@ -231,6 +233,12 @@ def main() -> None:
               f"{e['ape_pick_rank']:.0f} ({e['ape_pick_rank_sound']:.0f}) | "
               f"{e['sol_pick_rank']:.0f} / {e['aol_pick_rank']:.0f} | {floor} |")
     print(f"pooled: precision {result['precision']:.3f}, recall {result['recall']:.3f}")
+    met = [n for n, e in result["studies"].items() if e["tau_sound"] >= e["tau_all"]]
+    worse = [n for n, e in result["studies"].items() if e["tau_sound"] < e["tau_all"]]
+    undefined = [n for n, e in result["studies"].items() if not np.isfinite(e["tau_sound"])]
+    print(f"τ APE sound ≥ all: met on {len(met)} of {len(result['studies'])}; not met on "
+          f"{', '.join(worse) or 'none'}; undefined (every trial flagged) on "
+          f"{', '.join(undefined) or 'none'}")
     print(f"({time.perf_counter() - start:.0f} s)")
     if args.json:
         args.json.write_text(json.dumps(result, indent=2, default=str))

@@ -2,7 +2,7 @@
 
 A trial's verdict comes from its consistency diagnostics (``perception.diagnostics``,
 aggregated over its executions). APE (Eq. 10) is the filter's own account of its error, so it
-can mislead in three known ways, each with a rule:
+can mislead in these known ways, each with a rule:
 
 * **over-confident filter**: innovations larger than the filter predicts, ``NIS / m >
   nis_high``. Its covariance, and so APE, is too small: the filter under-reports.
@@ -14,6 +14,12 @@ can mislead in three known ways, each with a rule:
 * **lagging filter**: whitened innovations correlated at lag 1 above ``rho1_high``: the
   filter follows the motion late, its errors are systematic and its covariance does not see
   them.
+* **persistent errors**: the whitened innovations summed over blocks of 10 updates have more
+  than ``variance_high`` times the variance a consistent filter gives them
+  (``variance_ratio``, the NIS of the sub-sampled innovations). Errors that persist over
+  many updates (a registration bias the filter follows, an over-adapted Q) are invisible to
+  the per-update NIS and to a small lag-1 autocorrelation but accumulate here; the factor 3
+  is the NIS rule's.
 
 The thresholds (:class:`TrustRule`) were set on the simulated studies; their precision and
 recall on every study with ground truth are in docs/BENCHMARKS.md
@@ -39,6 +45,7 @@ class TrustRule:
     nis_low: float = 0.2
     gap_share: float = 0.3
     rho1_high: float = 0.6
+    variance_high: float = 3.0
 
 
 @dataclass(frozen=True)
@@ -90,11 +97,17 @@ def verdict(diag: Mapping[str, float], rule: TrustRule | None = None) -> Verdict
         codes.append("lagging")
         reasons.append(f"the innovations are correlated (lag-1 autocorrelation {rho1:.2f}): "
                        "the filter lags the motion and its covariance does not see it")
+    vr = get("variance_ratio")
+    if vr > rule.variance_high:
+        codes.append("persistent errors")
+        reasons.append(f"the innovations summed over 10 updates are {vr:.1f}x larger than "
+                       "the filter predicts: errors persist over many updates (a drift the "
+                       "filter follows), so APE under-reports the error")
     return Verdict(sound=not reasons, reasons=tuple(reasons), codes=tuple(codes))
 
 
 #: The diagnostics a verdict reads; a trial with none of them reported is not judged.
-JUDGED_BY: tuple[str, ...] = ("nis_ratio", "gap_ape_share", "rho1")
+JUDGED_BY: tuple[str, ...] = ("nis_ratio", "gap_ape_share", "rho1", "variance_ratio")
 
 
 def judge(metrics: Mapping[str, float | None], rule: TrustRule | None = None) -> Verdict | None:

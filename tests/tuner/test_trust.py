@@ -56,3 +56,33 @@ def test_an_over_confident_filter_on_real_innovations_is_flagged() -> None:
         trace = run_akf(z, mask, cfg, innovations=True, Q0=1e-4 * np.eye(3), R0=r * np.eye(3))
         v = verdict(aggregate_diagnostics(diagnostics_batch(trace, t)))
         assert v.sound is sound, v.text
+
+
+def test_persistent_errors_rule_and_no_verdict_without_diagnostics() -> None:
+    from tuner.trust import judge
+
+    slow = verdict({**CALM, "variance_ratio": 8.0})
+    assert slow.codes == ("persistent errors",) and "8.0x larger" in slow.text
+    assert verdict({**CALM, "variance_ratio": 1.2}).sound
+    assert verdict({**CALM, "variance_ratio": 8.0}, TrustRule(variance_high=np.inf)).sound
+    # a trial without diagnostics (an older agent) is not judged, never "sound" by default
+    assert judge({"ape": 0.1, "sse": None, "n_obs": 10}) is None
+    assert judge({"ape": 0.1, "nis_ratio": None}) is None
+    assert judge({"ape": 0.1, "variance_ratio": 8.0}).codes == ("persistent errors",)
+
+
+def test_variance_ratio_sees_persistent_errors_that_lag_one_hides() -> None:
+    from perception.diagnostics import autocorrelation, variance_ratio
+
+    rng = np.random.default_rng(0)
+    white = rng.standard_normal((4000, 3))
+    assert variance_ratio(white) == pytest.approx(1.0, abs=0.15)
+    # white noise plus a slow error of the same variance (period ~250 updates), normalised
+    # to unit variance: ρ₁ ≈ 1/2, below the lagging rule's 0.6, while the sums over 10
+    # updates carry the slow part 10 times (ratio ≈ (10 + 100) / 10 / 2 ≈ 5 > 3)
+    slow = white + np.sqrt(2.0) * np.sin(np.arange(4000) / 40.0)[:, None]
+    nu = slow / slow.std(axis=0)
+    rho1 = float(np.mean(autocorrelation(nu, 1)[0]))
+    assert 0.2 < rho1 < TrustRule().rho1_high
+    assert variance_ratio(nu) > TrustRule().variance_high
+    assert np.isnan(variance_ratio(white[:15]))
