@@ -83,9 +83,9 @@ import logging
 import math
 import threading
 import unicodedata
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
@@ -335,6 +335,20 @@ class ValidationView:
     def n(self) -> int:
         """How many finite SSE values the summary uses."""
         return sum(v is not None for v in self.sse)
+
+
+@dataclass(frozen=True)
+class CampaignViewPage:
+    """One page of campaigns as lists show them (``Engine.campaign_page``): ``views`` in page
+    order, ``validations`` by campaign id (overview pages only), ``more`` when a next page
+    follows the last view, ``total`` campaigns in all, and ``newest`` as
+    ``service.storage.records.CampaignPage`` has it."""
+
+    views: list[CampaignView]
+    total: int
+    more: bool
+    validations: dict[int, ValidationView] = field(default_factory=dict)
+    newest: dict[tuple[str, str, str], int] = field(default_factory=dict)
 
 
 # -- the engine -----------------------------------------------------------------------------
@@ -920,6 +934,25 @@ class Engine:
                                       None if best is None else _best(c, best)))
         return views
 
+    def campaign_page(
+        self, limit: int, *, after: int | None = None, newest_first: bool = False,
+        overview: bool = False,
+    ) -> CampaignViewPage:
+        """A page of tuning campaigns, as ``list_campaigns`` shows them, in a fixed number of
+        queries (``Store.campaign_page``); ``overview`` adds each one's latest validation."""
+        page = self.store.campaign_page(limit, after=after, newest_first=newest_first,
+                                        kind=TUNING, overview=overview)
+        views, validations = [], {}
+        for item in page.items:
+            c, best = item.campaign, item.best
+            views.append(CampaignView(c, _progress(c, item.counts),
+                                      None if best is None else _best(c, best)))
+            if item.validation is not None:
+                validations[c.id] = _validation_view_of(
+                    c.id, item.validation, item.validation_trials, item.validation_executions)
+        return CampaignViewPage(views=views, total=page.total, more=page.more,
+                                validations=validations, newest=page.newest)
+
     # -- validations (any thread) -----------------------------------------------------------
 
     def validate_campaign(self, campaign_id: int, executions: int) -> tuple[ValidationView, bool]:
@@ -976,32 +1009,8 @@ class Engine:
         return self._validation_view(campaign_id, rows[-1]) if rows else None
 
     def _validation_view(self, campaign_id: int, v: CampaignRow) -> ValidationView:
-        trials = self.store.list_trials(v.id)
-        trial = trials[0] if trials else None
-        sse: list[float | None] = [None] * v.executions_per_trial
-        agents: list[str] = []
-        executions = self.store.list_campaign_executions(v.id)
-        for e in executions:
-            if 0 <= e.index < len(sse):
-                sse[e.index] = e.sse
-            if e.agent not in agents:
-                agents.append(e.agent)
-        finite = [x for x in sse if x is not None and math.isfinite(x)]
-        mean = std = ci = None
-        if len(finite) >= 2:
-            summary = validation_from(np.asarray(finite))
-            mean, ci = summary.sse_mean, summary.sse_ci95
-            std = float(np.std(finite, ddof=1))
-        elif finite:
-            mean = float(finite[0])
-        opts = v.strategy_options
-        return ValidationView(
-            campaign_id=campaign_id, validation=v,
-            trial_id=int(opts.get("trial_id", 0)), trial_seq=int(opts.get("trial_seq", 0)),
-            theta=list(trial.theta) if trial else [], params=dict(trial.params) if trial else {},
-            executions=v.executions_per_trial, sse=sse, agents=agents,
-            sse_mean=mean, sse_std=std, sse_ci95=ci, executions_recorded=len(executions),
-        )
+        return _validation_view_of(campaign_id, v, self.store.list_trials(v.id),
+                                   self.store.list_campaign_executions(v.id))
 
     def list_trials(
         self, campaign_id: int, *, offset: int = 0, limit: int | None = None
@@ -1027,6 +1036,35 @@ class Engine:
         except Exception as exc:
             database = f"error: {type(exc).__name__}"
         return {"database": database, "worker": "running" if self.running else "stopped"}
+
+
+def _validation_view_of(campaign_id: int, v: CampaignRow, trials: Sequence[TrialRow],
+                        executions: Sequence[ExecutionRow]) -> ValidationView:
+    """The view of validation ``v`` of ``campaign_id`` from its trials and executions."""
+    trial = trials[0] if trials else None
+    sse: list[float | None] = [None] * v.executions_per_trial
+    agents: list[str] = []
+    for e in executions:
+        if 0 <= e.index < len(sse):
+            sse[e.index] = e.sse
+        if e.agent not in agents:
+            agents.append(e.agent)
+    finite = [x for x in sse if x is not None and math.isfinite(x)]
+    mean = std = ci = None
+    if len(finite) >= 2:
+        summary = validation_from(np.asarray(finite))
+        mean, ci = summary.sse_mean, summary.sse_ci95
+        std = float(np.std(finite, ddof=1))
+    elif finite:
+        mean = float(finite[0])
+    opts = v.strategy_options
+    return ValidationView(
+        campaign_id=campaign_id, validation=v,
+        trial_id=int(opts.get("trial_id", 0)), trial_seq=int(opts.get("trial_seq", 0)),
+        theta=list(trial.theta) if trial else [], params=dict(trial.params) if trial else {},
+        executions=v.executions_per_trial, sse=sse, agents=agents,
+        sse_mean=mean, sse_std=std, sse_ci95=ci, executions_recorded=len(executions),
+    )
 
 
 def _policy(c: CampaignRow) -> ExecutionPolicy:

@@ -61,6 +61,7 @@ from typing import Any, Literal
 from robot_agent.contract.messages import Capabilities
 from service.storage.records import (
     AgentRow,
+    CampaignPage,
     CampaignRow,
     ExecutionRow,
     Lease,
@@ -142,6 +143,26 @@ class Store(ABC):
 
         Idempotent on a cancelled campaign; Conflict on a completed or failed one.
         Executions reported later for its trials are still stored, but complete nothing.
+        """
+
+    @abstractmethod
+    def campaign_page(
+        self,
+        limit: int,
+        *,
+        after: int | None = None,
+        newest_first: bool = False,
+        kind: str = "tuning",
+        overview: bool = False,
+    ) -> CampaignPage:
+        """Up to ``limit`` campaigns of ``kind`` with their trial counts and best trial (as
+        ``trial_counts`` and ``best_trial`` give them), by id: ascending, or descending with
+        ``newest_first``; ``after`` is the last id of the previous page (keyset paging: a
+        campaign created meanwhile never shifts a page). ``overview=True`` adds each one's
+        latest validation with its trial and executions, and ``CampaignPage.newest``.
+
+        The number of statements is fixed: it grows neither with the page nor with the
+        campaigns stored (the index page polls this).
         """
 
     @abstractmethod

@@ -217,3 +217,33 @@ class Lease:
     campaign: CampaignRow
 
 
+
+
+@dataclass(frozen=True)
+class CampaignSummary:
+    """A campaign as a list shows it (``Store.campaign_page``): its row, trial counts and best
+    trial; with ``overview=True`` also its latest validation, that validation's trials (one)
+    and its executions by index."""
+
+    campaign: CampaignRow
+    counts: TrialCounts
+    best: TrialRow | None
+    validation: CampaignRow | None = None
+    validation_trials: tuple[TrialRow, ...] = ()
+    validation_executions: tuple[ExecutionRow, ...] = ()
+
+
+@dataclass(frozen=True)
+class CampaignPage:
+    """One page of campaigns in id order (``Store.campaign_page``).
+
+    ``more`` says whether campaigns follow the last item (ask again with ``after`` = its id);
+    ``total`` counts every campaign of the kind asked for. ``newest`` (``overview=True``): the
+    id of the newest campaign of that kind per ``(system, context, objective)``, for every
+    system and context on the page (the overview's suggested comparisons).
+    """
+
+    items: list[CampaignSummary]
+    total: int
+    more: bool
+    newest: dict[tuple[str, str, str], int] = field(default_factory=dict)

@@ -28,7 +28,9 @@ from service.storage.records import (
     TUNING,
     VALIDATION,
     AgentRow,
+    CampaignPage,
     CampaignRow,
+    CampaignSummary,
     Conflict,
     ExecutionRow,
     InvalidReport,
@@ -151,6 +153,21 @@ _END_TRIAL_LEASES = (
     .where(_LEASES.c.trial_id == bindparam("b_trial_id"), _LEASES.c.active.is_(True))
     .values(active=False, ended_at=bindparam("b_now"), end_reason="completed")
 )
+
+
+#: Which trials can be a campaign's best (``Store.best_trial``)...
+_BEST_CANDIDATE = (TrialModel.state == "completed", TrialModel.dropped.is_(False),
+                   TrialModel.objective_value.is_not(None))
+
+
+def _best_order() -> tuple[Any, ...]:
+    """... and their order, best first (the statement joins the trial's campaign). One order
+    whatever the objective: the key flips sign for maximised ones; ties go to the trial
+    completed first."""
+    value = TrialModel.objective_value
+    maximised = [o.value for o in objectives.Objective if o.maximise]
+    key = case((CampaignModel.objective.in_(maximised), -value), else_=value)
+    return key, TrialModel.completed_at, TrialModel.id
 
 
 # -- SQL implementation ---------------------------------------------------------------------
@@ -549,6 +566,122 @@ class SqlStore(Store):
                 acc.setdefault(cid, {})["executions"] = int(n)
         return {cid: TrialCounts(**d) for cid, d in acc.items()}
 
+    def campaign_page(
+        self,
+        limit: int,
+        *,
+        after: int | None = None,
+        newest_first: bool = False,
+        kind: str = TUNING,
+        overview: bool = False,
+    ) -> CampaignPage:
+        if isinstance(limit, bool) or not isinstance(limit, int) or limit < 1:
+            raise ValueError(f"limit must be an integer >= 1, got {limit!r}")
+        campaigns = CampaignModel.__table__
+        q = select(campaigns).where(campaigns.c.kind == kind)
+        if after is not None:
+            q = q.where(campaigns.c.id < after if newest_first else campaigns.c.id > after)
+        # One row beyond the page says whether another page follows.
+        q = q.order_by(campaigns.c.id.desc() if newest_first else campaigns.c.id).limit(limit + 1)
+        with self.db.read() as s:
+            rows = [_campaign_row(r) for r in s.execute(q)]
+            more, rows = len(rows) > limit, rows[:limit]
+            ids = [c.id for c in rows]
+            total = int(s.scalar(select(func.count()).select_from(campaigns)
+                                 .where(campaigns.c.kind == kind)) or 0)
+            best = self._best_trials(s, ids)
+            validations: dict[int, CampaignRow] = {}
+            v_trials: dict[int, list[TrialRow]] = {}
+            v_execs: dict[int, list[ExecutionRow]] = {}
+            newest: dict[tuple[str, str, str], int] = {}
+            if overview:
+                validations, v_trials, v_execs = self._latest_validations(s, ids)
+                newest = self._newest_ids(s, kind, rows)
+        counts = self.trial_counts(ids)  # its own session: an in-memory SQLite reads one at a time
+        items = []
+        for c in rows:
+            v = validations.get(c.id)
+            items.append(CampaignSummary(
+                campaign=c, counts=counts.get(c.id, TrialCounts()), best=best.get(c.id),
+                validation=v,
+                validation_trials=tuple(v_trials.get(v.id, ())) if v else (),
+                validation_executions=tuple(v_execs.get(v.id, ())) if v else (),
+            ))
+        return CampaignPage(items=items, total=total, more=more, newest=newest)
+
+    @staticmethod
+    def _best_trials(s: Session, ids: Sequence[int]) -> dict[int, TrialRow]:
+        """``best_trial`` of many campaigns in one statement (a window over their trials)."""
+        rank = func.row_number().over(partition_by=TrialModel.campaign_id,
+                                      order_by=_best_order()).label("rank")
+        ranked = (
+            select(TrialModel.__table__, CampaignModel.executions_per_trial, rank)
+            .join(CampaignModel, CampaignModel.id == TrialModel.campaign_id)
+            .where(TrialModel.campaign_id.in_(ids), *_BEST_CANDIDATE)
+            .subquery()
+        )
+        q = select(ranked).where(ranked.c.rank == 1)
+        # As best_trial: a completed trial has all its executions.
+        return {r.campaign_id: _trial_row(r, r.executions_per_trial) for r in s.execute(q)}
+
+    @staticmethod
+    def _latest_validations(
+        s: Session, ids: Sequence[int]
+    ) -> tuple[dict[int, CampaignRow], dict[int, list[TrialRow]], dict[int, list[ExecutionRow]]]:
+        """The newest validation of each of ``ids``, with its trials and executions: three
+        statements for any number of campaigns."""
+        campaigns = CampaignModel.__table__
+        latest = (
+            select(campaigns.c.parent_id, func.max(campaigns.c.id).label("vid"))
+            .where(campaigns.c.kind == VALIDATION, campaigns.c.parent_id.in_(ids))
+            .group_by(campaigns.c.parent_id)
+            .subquery()
+        )
+        found = {r.parent_id: _campaign_row(r) for r in s.execute(
+            select(campaigns).join(latest, latest.c.vid == campaigns.c.id))}
+        vids = [v.id for v in found.values()]
+        trials: dict[int, list[TrialRow]] = {}
+        execs: dict[int, list[ExecutionRow]] = {}
+        if not vids:
+            return found, trials, execs
+        n_done: dict[int, int] = {}
+        for r in s.execute(
+            select(ExecutionModel.__table__, TrialModel.campaign_id)
+            .join(TrialModel, TrialModel.id == ExecutionModel.trial_id)
+            .where(TrialModel.campaign_id.in_(vids))
+            .order_by(ExecutionModel.trial_id, ExecutionModel.index)
+        ):
+            n_done[r.trial_id] = n_done.get(r.trial_id, 0) + 1
+            execs.setdefault(r.campaign_id, []).append(ExecutionRow(
+                id=r.id, trial_id=r.trial_id, index=r.exec_index, metrics=dict(r.metrics or {}),
+                agent=r.agent, job_id=r.job_id, started_at=r.started_at,
+                finished_at=r.finished_at, recorded_at=r.recorded_at,
+            ))
+        for r in s.execute(select(TrialModel.__table__).where(TrialModel.campaign_id.in_(vids))
+                           .order_by(TrialModel.seq)):
+            trials.setdefault(r.campaign_id, []).append(_trial_row(r, n_done.get(r.id, 0)))
+        return found, trials, execs
+
+    @staticmethod
+    def _newest_ids(s: Session, kind: str, rows: Sequence[CampaignRow]
+                    ) -> dict[tuple[str, str, str], int]:
+        """Newest campaign id of ``kind`` per (system, context, objective) for the systems
+        and contexts of ``rows``."""
+        pairs = {(c.system, c.context) for c in rows}
+        if not pairs:
+            return {}
+        q = (
+            select(CampaignModel.system, CampaignModel.context, CampaignModel.objective,
+                   func.max(CampaignModel.id))
+            .where(CampaignModel.kind == kind,
+                   CampaignModel.system.in_(sorted({p[0] for p in pairs})),
+                   CampaignModel.context.in_(sorted({p[1] for p in pairs})))
+            .group_by(CampaignModel.system, CampaignModel.context, CampaignModel.objective)
+        )
+        return {(system, context, objective): int(cid)
+                for system, context, objective, cid in s.execute(q)
+                if (system, context) in pairs}
+
     # -- trials -----------------------------------------------------------------------------
 
     def add_trials(
@@ -699,16 +832,11 @@ class SqlStore(Store):
             return [_trial_row(r, r.n_done) for r in s.execute(q)]
 
     def best_trial(self, campaign_id: int) -> TrialRow | None:
-        value = TrialModel.objective_value
-        maximised = [o.value for o in objectives.Objective if o.maximise]
-        # One query whatever the objective: the sort key flips sign for maximised ones.
-        key = case((CampaignModel.objective.in_(maximised), -value), else_=value)
         q = (
             select(TrialModel.__table__, CampaignModel.executions_per_trial)
             .join(CampaignModel, CampaignModel.id == TrialModel.campaign_id)
-            .where(TrialModel.campaign_id == campaign_id, TrialModel.state == "completed",
-                   TrialModel.dropped.is_(False), value.is_not(None))
-            .order_by(key, TrialModel.completed_at, TrialModel.id)
+            .where(TrialModel.campaign_id == campaign_id, *_BEST_CANDIDATE)
+            .order_by(*_best_order())
             .limit(1)
         )
         with self.db.read() as s:
