@@ -44,7 +44,7 @@ from fastapi.responses import JSONResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
 
-from service import report
+from service import paging, report
 from service.engine import (
     MAX_VALIDATION_EXECUTIONS,
     MIN_VALIDATION_EXECUTIONS,
@@ -59,6 +59,7 @@ from service.engine import (
 )
 from service.http_guard import RequestGuard
 from service.pages import install_pages
+from service.paging import PageRequest
 from service.settings import Settings, get_settings
 from service.storage import ExecutionRow, SqlStore, Store, TrialRow
 from tuner.registry import SYSTEMS, SystemSpec
@@ -306,11 +307,34 @@ def _report_json(data: dict[str, Any]) -> Response:
 # Python and letting FastAPI validate them again, which matters for 1,000-trial lists.
 _TRIALS = TypeAdapter(list[TrialOut])
 _EXECUTIONS = TypeAdapter(list[ExecutionOut])
+_CAMPAIGNS = TypeAdapter(list[CampaignOut])
+_AGENTS = TypeAdapter(list[AgentOut])
+_SYSTEMS = TypeAdapter(list[dict[str, Any]])
+
+#: Every list route pages (``service.paging``): ``limit``, ``cursor``, ``Link`` / ``X-Total-Count``.
+Page = Annotated[PageRequest, Depends(paging.page)]
+_PAGED = {200: {"headers": paging.PAGE_HEADERS, "description": "one page of the list "
+                "(service.paging: limit, cursor; Link rel=next, X-Total-Count)"}}
 
 
 def _json(adapter: TypeAdapter[Any], rows: Sequence[TrialRow] | Sequence[ExecutionRow]) -> Response:
-    models = adapter.validate_python(rows, from_attributes=True)
-    return Response(adapter.dump_json(models), media_type="application/json")
+    return Response(_dump(adapter, rows), media_type="application/json")
+
+
+def _dump(adapter: TypeAdapter[Any], rows: Sequence[Any]) -> bytes:
+    return adapter.dump_json(adapter.validate_python(rows, from_attributes=True))
+
+
+def _paged_in_memory(request: Request, page: PageRequest, lst: str, rows: Sequence[Any],
+                     key: Callable[[Any], Any], dump: Callable[[Sequence[Any]], bytes]
+                     ) -> Response:
+    """One page of a short list held in memory, sorted by ``key`` (agents, executions of one
+    trial, systems): keyset paging as the stored lists have it."""
+    key_type = int if not rows or isinstance(key(rows[0]), int) else str
+    rest = paging.after_key(rows, key, page.after(lst, key_type))
+    part = rest[: page.limit]
+    last = key(part[-1]) if len(rest) > page.limit else None
+    return paging.paged(dump(part), request, page, lst, last, len(rows))
 
 
 def _best_params_response(eng: Engine, campaign_id: int, fmt: str, node: str | None) -> Response:
@@ -577,10 +601,13 @@ def create_app(
         return _campaign_out(eng.create_campaign(spec))
 
     @app.get("/api/campaigns", response_model=list[CampaignOut], tags=["campaigns"],
-             dependencies=reading, responses=_READ_ERRORS)
-    def list_campaigns() -> list[CampaignOut]:
-        """All campaigns with progress and best trial so far."""
-        return [_campaign_out(v) for v in eng.list_campaigns()]
+             dependencies=reading, responses={**_PAGED, **_READ_ERRORS})
+    def list_campaigns(request: Request, page: Page) -> Response:
+        """Campaigns with progress and best trial so far, oldest first (by id); paged."""
+        got = eng.campaign_page(page.limit, after=page.after("campaigns", int))
+        body = _CAMPAIGNS.dump_json([_campaign_out(v) for v in got.views])
+        last = got.views[-1].campaign.id if got.more and got.views else None
+        return paging.paged(body, request, page, "campaigns", last, got.total)
 
     @app.get("/api/campaigns/{campaign_id}", response_model=CampaignOut, tags=["campaigns"],
              dependencies=reading, responses={**_READ_ERRORS, **_errors(404)})
@@ -596,21 +623,38 @@ def create_app(
         return _campaign_out(eng.cancel_campaign(campaign_id))
 
     @app.get("/api/campaigns/{campaign_id}/trials", response_model=list[TrialOut],
-             dependencies=reading, tags=["campaigns"], responses={**_READ_ERRORS, **_errors(404)})
+             dependencies=reading, tags=["campaigns"],
+             responses={**_PAGED, **_READ_ERRORS, **_errors(404)})
     def list_trials(
+        request: Request,
         campaign_id: CampaignId,
-        offset: Annotated[int, Query(ge=0, le=MAX_ID)] = 0,
-        limit: Annotated[int | None, Query(ge=1, le=100_000)] = None,
+        page: Page,
+        offset: Annotated[int | None, Query(
+            ge=0, le=MAX_ID, description="first page only: skip this many trials (the "
+            "cursor is the way on; kept for older clients)")] = None,
     ) -> Response:
-        """Trials by seq, with trial means once completed."""
-        return _json(_TRIALS, eng.list_trials(campaign_id, offset=offset, limit=limit))
+        """Trials by seq, with trial means once completed; paged."""
+        after = page.after("trials", int)
+        if offset is not None and after is not None:
+            raise paging.bad_query("offset", "give cursor or offset, not both", offset)
+        rows = eng.list_trials(campaign_id, offset=offset or 0, limit=page.limit + 1,
+                               after_seq=after)
+        counts = eng.store.trial_counts([campaign_id])[campaign_id]
+        total = counts.queued + counts.leased + counts.completed + counts.cancelled
+        last = rows[page.limit - 1].seq if len(rows) > page.limit else None
+        return paging.paged(_dump(_TRIALS, rows[: page.limit]), request, page, "trials", last,
+                            total)
 
     @app.get("/api/campaigns/{campaign_id}/trials/{trial_id}/executions",
              response_model=list[ExecutionOut], tags=["campaigns"], dependencies=reading,
-             responses={**_READ_ERRORS, **_errors(404)})
-    def list_executions(campaign_id: CampaignId, trial_id: TrialId) -> Response:
-        """Executions recorded for a trial, by index."""
-        return _json(_EXECUTIONS, eng.list_executions(campaign_id, trial_id))
+             responses={**_PAGED, **_READ_ERRORS, **_errors(404)})
+    def list_executions(
+        request: Request, campaign_id: CampaignId, trial_id: TrialId, page: Page
+    ) -> Response:
+        """Executions recorded for a trial, by index; paged."""
+        rows = eng.list_executions(campaign_id, trial_id)  # at most the trial's executions
+        return _paged_in_memory(request, page, "executions", rows, lambda e: e.index,
+                                lambda part: _dump(_EXECUTIONS, part))
 
     @app.post("/api/campaigns/{campaign_id}/validate", dependencies=mutating,
               response_model=ValidationOut, tags=["validation"],
@@ -676,11 +720,18 @@ def create_app(
         formatted with units. 404 if the trial is not the campaign's."""
         return _report_json(report.trial_report(eng, campaign_id, trial_id))
 
-    @app.get("/api/overview", dependencies=reading, tags=["report"], responses=_READ_ERRORS)
-    def overview_report() -> Response:
-        """Everything the campaign list (``/``) shows: per campaign status, progress, best
-        value and validation, formatted, and the suggested comparisons."""
-        return _report_json(report.index_report(eng))
+    @app.get("/api/overview", dependencies=reading, tags=["report"],
+             responses={**_PAGED, **_READ_ERRORS})
+    def overview_report(request: Request, page: Page) -> Response:
+        """Everything the campaign list (``/``) shows for one page of campaigns, newest
+        first: status, progress, best value and validation, formatted, and the suggested
+        comparisons; paged as the lists are (``page`` in the body says the same)."""
+        data = report.index_report(eng, limit=page.limit,
+                                   after=page.after(report.OVERVIEW_LIST, int))
+        out = _report_json(data)
+        out.headers.update(paging.page_headers(request, page, report.OVERVIEW_LIST,
+                                               data["page"]["after"], data["page"]["total"]))
+        return out
 
     @app.get("/api/compare", tags=["report"], dependencies=reading,
              responses={**_READ_ERRORS, **_errors(404)})
@@ -697,16 +748,22 @@ def create_app(
         return _report_json(report.compare_report(eng, a, b, margin=margin))
 
     @app.get("/api/agents", dependencies=reading, response_model=list[AgentOut], tags=["agents"],
-             responses=_READ_ERRORS)
-    def list_agents() -> list[AgentOut]:
-        """Agents seen by the server, online or not."""
-        return [_agent_out(a) for a in eng.list_agents()]
+             responses={**_PAGED, **_READ_ERRORS})
+    def list_agents(request: Request, page: Page) -> Response:
+        """Agents seen by the server, online or not, by name; paged."""
+        rows = sorted(eng.list_agents(), key=lambda a: a.name)
+        return _paged_in_memory(request, page, "agents", rows, lambda a: a.name,
+                                lambda part: _AGENTS.dump_json([_agent_out(a) for a in part]))
 
-    @app.get("/api/systems", tags=["systems"])
-    def list_systems() -> list[dict[str, Any]]:
-        """Every system this server tunes (the registry): contexts and what they are called,
-        parameters with units, ranges and current values, state and filter settings."""
-        return [_system_out(s) for s in SYSTEMS]
+    @app.get("/api/systems", tags=["systems"], response_model=list[dict[str, Any]],
+             responses={**_PAGED, **_errors(400, 500)})
+    def list_systems(request: Request, page: Page) -> Response:
+        """Every system this server tunes (the registry, in its order): contexts and what
+        they are called, parameters with units, ranges and current values, state and filter
+        settings; paged."""
+        rows = list(enumerate(SYSTEMS))
+        return _paged_in_memory(request, page, "systems", rows, lambda r: r[0],
+                                lambda part: _SYSTEMS.dump_json([_system_out(s) for _, s in part]))
 
     @app.get("/api/health", response_model=HealthOut, tags=["health"],
              responses={503: {"model": HealthOut, "description": "database unreachable"},

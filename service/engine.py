@@ -1013,9 +1013,11 @@ class Engine:
                                    self.store.list_campaign_executions(v.id))
 
     def list_trials(
-        self, campaign_id: int, *, offset: int = 0, limit: int | None = None
+        self, campaign_id: int, *, offset: int = 0, limit: int | None = None,
+        after_seq: int | None = None,
     ) -> list[TrialRow]:
-        return self.store.list_trials(campaign_id, offset=offset, limit=limit)
+        return self.store.list_trials(campaign_id, offset=offset, limit=limit,
+                                      after_seq=after_seq)
 
     def list_executions(self, campaign_id: int, trial_id: int) -> list[ExecutionRow]:
         """Executions of a trial of that campaign (NotFound if either is unknown or unrelated)."""

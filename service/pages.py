@@ -1,6 +1,7 @@
 """The web report's pages and static files, added to the REST app by ``service.api.create_app``.
 
-``/``                       campaigns with status, best value, validation; compare links
+``/``                       campaigns with status, best value, validation; compare links;
+                            one page, newest first (``?limit=&cursor=`` as ``/api/overview``)
 ``/campaigns/{id}``         one campaign, live while it runs (``service.report.campaign_report``)
 ``/campaigns/{id}/trials/{trial_id}``  one trial: θ, means and executions (``trial_report``)
 ``/compare?a={id}&b={id}``  two campaigns side by side with the verdict (``compare_report``)
@@ -28,7 +29,7 @@ from fastapi.responses import HTMLResponse, RedirectResponse, Response, Streamin
 from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from service import report
+from service import paging, report
 from service.engine import Engine, NotFound
 
 _MAX_ID = 2**31 - 1
@@ -72,9 +73,23 @@ def _html_stream(parts: Iterator[str]) -> StreamingResponse:
 def install_pages(app: FastAPI, engine: Engine) -> None:
     """Add the pages, the static files and an HTML 404 for non-API paths to ``app``."""
 
+    def index_page(limit: str | None, cursor: str | None) -> HTMLResponse:
+        """One page of the campaign list (``?limit=..&cursor=..`` as ``/api/overview``)."""
+        n = paging.DEFAULT_LIMIT if limit is None else _parse_id(limit)
+        if n is None or n > paging.MAX_LIMIT:
+            return not_found(f"limit must be an integer from 1 to {paging.MAX_LIMIT}.", 400)
+        try:
+            after = (None if cursor is None
+                     else paging.decode_cursor(cursor, report.OVERVIEW_LIST, int))
+        except ValueError:
+            return not_found("That page of campaigns does not exist: its cursor is not one "
+                             "this list gave out. Start from the first page, /.", 400)
+        return HTMLResponse(report.render("index.html", report.index_report(
+            engine, limit=n, after=after)), headers={"Cache-Control": "no-store"})
+
     @app.get("/", response_class=HTMLResponse, include_in_schema=False)
-    def index() -> HTMLResponse:
-        return HTMLResponse(report.render("index.html", report.index_report(engine)))
+    def index(limit: str | None = None, cursor: str | None = None) -> HTMLResponse:
+        return index_page(limit, cursor)
 
     @app.get("/campaigns/{campaign_id}", response_class=HTMLResponse, include_in_schema=False)
     def campaign_page(campaign_id: str) -> Response:
@@ -113,7 +128,7 @@ def install_pages(app: FastAPI, engine: Engine) -> None:
         margin: Annotated[float, Query(gt=0, lt=10)] = report.DEFAULT_MARGIN,
     ) -> Response:
         if a is None and b is None:
-            return HTMLResponse(report.render("index.html", report.index_report(engine)))
+            return index_page(None, None)
         ia, ib = _parse_id(a), _parse_id(b)
         if ia is None or ib is None:
             return not_found("Compare needs two campaign ids: /compare?a=1&b=2.", 400)

@@ -39,12 +39,14 @@ from datetime import UTC, datetime
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlencode
 
 import numpy as np
 from scipy import stats
 
 from perception.metrics import METRICS, ExecutionMetrics
 from perception.params import ParamSpace
+from service import paging
 from service.engine import (
     CampaignSpec,
     CampaignView,
@@ -1143,22 +1145,31 @@ def compare_report(
 # -- the list -------------------------------------------------------------------------------
 
 
-def index_report(engine: Engine) -> dict[str, Any]:
-    """The campaign list of ``/``: status, progress, best value, validation, compare links.
+#: The campaign list of ``/`` and ``/api/overview``: its cursors are of this list (newest first).
+OVERVIEW_LIST = "overview"
 
-    The page polls ``/api/overview`` (this dict) and updates each row in place; it reloads
-    itself when campaigns appear or disappear. ``display`` holds each row's cells under
-    ``c{id}.status``, ``c{id}.progress``, ``c{id}.best``, ``c{id}.best_trial`` and
-    ``c{id}.validation``; ``display["ids"]`` is the shown ids, comma-separated.
+
+def index_report(engine: Engine, *, limit: int = paging.DEFAULT_LIMIT,
+                 after: int | None = None) -> dict[str, Any]:
+    """The campaign list of ``/``: one page of campaigns, newest first (``limit`` of them,
+    those with ids below ``after``): status, progress, best value, validation, compare links.
+
+    The page polls ``urls.api`` (``/api/overview`` for this same page) and updates each row
+    in place; it reloads itself when campaigns appear or disappear. ``display`` holds each
+    row's cells under ``c{id}.status``, ``c{id}.progress``, ``c{id}.best``,
+    ``c{id}.best_trial`` and ``c{id}.validation``; ``display["ids"]`` is the shown ids,
+    comma-separated. ``page``: ``total`` campaigns, ``limit``, ``after`` (the id the next
+    page starts below, or None on the last page) and the ``next`` / ``first`` page URLs.
+    A fixed number of queries whatever the number of campaigns (``Store.campaign_page``).
     """
     rows = []
     display: dict[str, str | None] = {}
     live = False
-    views = engine.list_campaigns()
-    for view in views:
+    got = engine.campaign_page(limit, after=after, newest_first=True, overview=True)
+    for view in got.views:
         c = view.campaign
         best = view.best
-        val = engine.get_validation(c.id)
+        val = got.validations.get(c.id)
         live = live or c.status in ACTIVE_STATUSES or (
             val is not None and val.status in ACTIVE_STATUSES)
         row = {
@@ -1183,14 +1194,29 @@ def index_report(engine: Engine) -> dict[str, Any]:
         })
     display["ids"] = ",".join(str(r["id"]) for r in rows)
     display["updated"] = datetime.now(UTC).strftime("%H:%M:%S")
-    pairs = suggested_pairs(views)
-    return json_safe({"kind": "index", "campaigns": rows, "pairs": pairs, "units": UNITS,
+    nxt = rows[-1]["id"] if got.more and rows else None
+    here = _page_query(limit, after)
+    return json_safe({"kind": "index", "campaigns": rows,
+                      "pairs": suggested_pairs(got.views, got.newest), "units": UNITS,
                       "form": campaign_form(),
-                      # "live" while any campaign or validation runs; "poll" always: a new
-                      # campaign can be created at any time.
+                      # "live" while any campaign or validation of the page runs; "poll"
+                      # always: a new campaign can be created at any time.
                       "flags": {"live": live, "poll": True},
-                      "display": display, "figures": {}, "urls": {"api": "/api/overview"},
+                      "display": display, "figures": {},
+                      # The page polls its own page only.
+                      "urls": {"api": "/api/overview" + here},
+                      "page": {"total": got.total, "limit": limit, "after": nxt,
+                               "first": None if after is None else "/" + _page_query(limit),
+                               "next": None if nxt is None else "/" + _page_query(limit, nxt)},
                       "generated_at": datetime.now(UTC)})
+
+
+def _page_query(limit: int, after: int | None = None) -> str:
+    """``?limit=..&cursor=..`` of a page of the overview (only what differs from the first)."""
+    query = {} if limit == paging.DEFAULT_LIMIT else {"limit": str(limit)}
+    if after is not None:
+        query["cursor"] = paging.encode_cursor(OVERVIEW_LIST, after)
+    return "?" + urlencode(query) if query else ""
 
 
 def campaign_form() -> dict[str, Any]:
@@ -1207,21 +1233,19 @@ def campaign_form() -> dict[str, Any]:
     }
 
 
-def suggested_pairs(views: Sequence[CampaignView]) -> list[dict[str, Any]]:
-    """For each ground-truth-free campaign, the newest SSE campaign on the same system and
-    context: the comparison the product is about."""
-    sse: dict[tuple[str, str], CampaignRow] = {}
-    for v in views:
-        c = v.campaign
-        if c.objective == objectives.Objective.SSE.value:
-            sse[(c.system, c.context)] = c  # views are oldest first: the newest wins
+def suggested_pairs(views: Sequence[CampaignView],
+                    newest: Mapping[tuple[str, str, str], int]) -> list[dict[str, Any]]:
+    """For each ground-truth-free campaign of ``views``, the newest SSE campaign on the same
+    system and context (``newest``: id per system, context and objective, as
+    ``Engine.campaign_page`` gives it): the comparison the product is about."""
+    sse = objectives.Objective.SSE.value
     pairs = []
     for v in views:
         c = v.campaign
-        ref = sse.get((c.system, c.context))
-        if c.objective != objectives.Objective.SSE.value and ref is not None:
-            pairs.append({"a": c.id, "b": ref.id,
-                          "label": f"#{c.id} {c.objective.upper()} vs #{ref.id} SSE "
+        ref = newest.get((c.system, c.context, sse))
+        if c.objective != sse and ref is not None:
+            pairs.append({"a": c.id, "b": ref,
+                          "label": f"#{c.id} {c.objective.upper()} vs #{ref} SSE "
                                    f"({c.system}/{c.context})"})
     return pairs
 

@@ -219,8 +219,10 @@ class Store(ABC):
         order: Literal["seq", "completion"] = "seq",
         offset: int = 0,
         limit: int | None = None,
+        after_seq: int | None = None,
     ) -> list[TrialRow]:
-        """Trials of a campaign (NotFound if it does not exist), by seq or completion order."""
+        """Trials of a campaign (NotFound if it does not exist), by seq or completion order;
+        ``after_seq``: only those with a higher seq (keyset paging, with ``order="seq"``)."""
 
     @abstractmethod
     def best_trial(self, campaign_id: int) -> TrialRow | None:

@@ -800,6 +800,7 @@ class SqlStore(Store):
         order: Literal["seq", "completion"] = "seq",
         offset: int = 0,
         limit: int | None = None,
+        after_seq: int | None = None,
     ) -> list[TrialRow]:
         counts = (
             select(ExecutionModel.trial_id.label("trial_id"), func.count().label("n"))
@@ -818,6 +819,8 @@ class SqlStore(Store):
         )
         if states is not None:
             q = q.where(TrialModel.state.in_(list(states)))
+        if after_seq is not None:
+            q = q.where(TrialModel.seq > int(after_seq))
         if order == "completion":
             q = q.order_by(TrialModel.completed_at.is_(None), TrialModel.completed_at,
                            TrialModel.id)

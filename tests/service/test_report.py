@@ -225,7 +225,8 @@ def test_overview_lists_every_campaign_as_the_index_shows_it(
         campaigns = c.get("/api/campaigns").json()
     assert data["kind"] == "index" and data["urls"]["api"] == "/api/overview"
     assert data["flags"] == {"live": True, "poll": True}  # "running" and "empty" are active
-    assert data["display"]["ids"] == ",".join(str(x["id"]) for x in campaigns)
+    # The list pages oldest first, the overview newest first (its first page is the news).
+    assert data["display"]["ids"] == ",".join(str(x["id"]) for x in reversed(campaigns))
     for x in campaigns:
         key = f"c{x['id']}."
         assert data["display"][key + "status"] == x["status"]
