@@ -156,7 +156,7 @@ def _statements(store: SqlStore) -> Iterator[list[str]]:
     """The SQL statements the store sends while the block runs (both of its engines)."""
     seen: list[str] = []
 
-    def count(conn, cursor, statement, *args) -> None:  # noqa: ANN001
+    def count(conn, cursor, statement, *args) -> None:
         seen.append(statement)
 
     engines = {id(e): e for e in (store.db.engine, store.db._write_engine)}.values()
