@@ -40,6 +40,8 @@ import httpx
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from service.paging import MAX_LIMIT
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -283,7 +285,8 @@ def _run(
         return None
 
     def agents_online() -> bool:
-        online = [a for a in api.get("/api/agents") if a["online"] and a["has_ground_truth"]
+        online = [a for a in api.get("/api/agents", limit=MAX_LIMIT)
+                  if a["online"] and a["has_ground_truth"]
                   and a["name"].startswith("demo-agent-")]
         return len(online) >= options.agents
 

@@ -4,7 +4,7 @@ A list takes ``limit`` (1..``MAX_LIMIT`` items, default ``DEFAULT_LIMIT``) and `
 for the first page). The body stays a JSON array of the items, in a stable order each list
 states; the response says how to go on in two headers:
 
-* ``Link: </api/...?limit=100&cursor=...>; rel="next"`` (RFC 8288) when another page follows,
+* ``Link: </api/...?limit=50&cursor=...>; rel="next"`` (RFC 8288) when another page follows,
   absent on the last page;
 * ``X-Total-Count``: how many items the whole list has now.
 
@@ -28,7 +28,7 @@ from fastapi import Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response
 
-DEFAULT_LIMIT = 100
+DEFAULT_LIMIT = 50
 MAX_LIMIT = 1000
 #: A cursor longer than this is not one of ours (a name key is at most 200 characters).
 MAX_CURSOR_CHARS = 400

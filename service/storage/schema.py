@@ -11,7 +11,8 @@ loses nothing:
 3. PostgreSQL: ``campaigns.system`` widened to 32 characters (declared systems' names);
 4. ``campaigns.options`` (baseline, warm start, executions policy; NULL reads as none),
    ``campaigns.stop_reason``, ``trials.executions_target`` and ``trials.racing`` (adaptive
-   executions), ``trials.proposal_ei`` (the stop rule's evidence).
+   executions), ``trials.proposal_ei`` (the stop rule's evidence);
+5. the index ``ix_campaigns_kind_target`` (the paged campaign list, ``Store.campaign_page``).
 
 Two servers starting on one PostgreSQL database serialise the upgrade on an advisory lock;
 SQLite writers of one process share the file's lock, and each step's ``ALTER`` is checked
@@ -87,7 +88,13 @@ def _add_campaign_options(conn: Connection, sqlite: bool) -> None:
                              + ("0" if sqlite else "false"))
 
 
-STEPS = (_add_validation_columns, _metrics_as_json, _widen_system, _add_campaign_options)
+def _add_campaign_list_index(conn: Connection, sqlite: bool) -> None:
+    conn.exec_driver_sql("CREATE INDEX IF NOT EXISTS ix_campaigns_kind_target "
+                         "ON campaigns (kind, system, context, objective, id)")
+
+
+STEPS = (_add_validation_columns, _metrics_as_json, _widen_system, _add_campaign_options,
+         _add_campaign_list_index)
 
 
 def create_schema(db: Database) -> None:

@@ -10,10 +10,11 @@ import uuid
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from datetime import datetime, timedelta
+from functools import lru_cache
 from typing import Any, Literal, TypeVar
 
 import numpy as np
-from sqlalchemy import bindparam, case, func, insert, select, update
+from sqlalchemy import bindparam, case, func, insert, literal, select, union_all, update
 from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import Session
 
@@ -168,6 +169,38 @@ def _best_order() -> tuple[Any, ...]:
     maximised = [o.value for o in objectives.Objective if o.maximise]
     key = case((CampaignModel.objective.in_(maximised), -value), else_=value)
     return key, TrialModel.completed_at, TrialModel.id
+
+
+def _best_of_many() -> Any:
+    """The best trial of each campaign in ``ids``: candidates ranked per campaign on narrow
+    rows (id and rank), then only the winners read in full."""
+    ranked = (
+        select(TrialModel.id.label("trial_id"), CampaignModel.executions_per_trial,
+               func.row_number().over(partition_by=TrialModel.campaign_id,
+                                      order_by=_best_order()).label("rank"))
+        .join(CampaignModel, CampaignModel.id == TrialModel.campaign_id)
+        .where(TrialModel.campaign_id.in_(bindparam("ids", expanding=True)), *_BEST_CANDIDATE)
+        .subquery()
+    )
+    return (select(_TRIALS, ranked.c.executions_per_trial)
+            .join(ranked, ranked.c.trial_id == _TRIALS.c.id).where(ranked.c.rank == 1))
+
+
+_BEST_OF_MANY = _best_of_many()
+
+
+@lru_cache(maxsize=64)
+def _newest_statement(n: int) -> Any:
+    """``n`` lookups of the newest campaign id of a kind, system, context and objective, each
+    an index seek (``ix_campaigns_kind_target``), in one statement: a GROUP BY would read every
+    campaign of the page's systems. Row ``(k, id)`` answers lookup ``k`` (id NULL: none)."""
+    c = CampaignModel.__table__.c
+    return union_all(*(
+        select(literal(k).label("k"), func.max(c.id).label("id"))
+        .where(c.kind == bindparam("kind"), c.system == bindparam(f"s{k}"),
+               c.context == bindparam(f"c{k}"), c.objective == bindparam(f"o{k}"))
+        for k in range(n)
+    ))
 
 
 # -- SQL implementation ---------------------------------------------------------------------
@@ -578,17 +611,20 @@ class SqlStore(Store):
         if isinstance(limit, bool) or not isinstance(limit, int) or limit < 1:
             raise ValueError(f"limit must be an integer >= 1, got {limit!r}")
         campaigns = CampaignModel.__table__
-        q = select(campaigns).where(campaigns.c.kind == kind)
+        # The count rides along (an uncorrelated subquery: evaluated once, from the index).
+        total_q = (select(func.count()).select_from(campaigns)
+                   .where(campaigns.c.kind == kind).scalar_subquery())
+        q = select(campaigns, total_q.label("total")).where(campaigns.c.kind == kind)
         if after is not None:
             q = q.where(campaigns.c.id < after if newest_first else campaigns.c.id > after)
         # One row beyond the page says whether another page follows.
         q = q.order_by(campaigns.c.id.desc() if newest_first else campaigns.c.id).limit(limit + 1)
         with self.db.read() as s:
-            rows = [_campaign_row(r) for r in s.execute(q)]
-            more, rows = len(rows) > limit, rows[:limit]
+            found = s.execute(q).all()
+            total = int(found[0].total) if found else int(s.scalar(total_q.element) or 0)
+            rows = [_campaign_row(r) for r in found[:limit]]
+            more = len(found) > limit
             ids = [c.id for c in rows]
-            total = int(s.scalar(select(func.count()).select_from(campaigns)
-                                 .where(campaigns.c.kind == kind)) or 0)
             best = self._best_trials(s, ids)
             validations: dict[int, CampaignRow] = {}
             v_trials: dict[int, list[TrialRow]] = {}
@@ -612,17 +648,9 @@ class SqlStore(Store):
     @staticmethod
     def _best_trials(s: Session, ids: Sequence[int]) -> dict[int, TrialRow]:
         """``best_trial`` of many campaigns in one statement (a window over their trials)."""
-        rank = func.row_number().over(partition_by=TrialModel.campaign_id,
-                                      order_by=_best_order()).label("rank")
-        ranked = (
-            select(TrialModel.__table__, CampaignModel.executions_per_trial, rank)
-            .join(CampaignModel, CampaignModel.id == TrialModel.campaign_id)
-            .where(TrialModel.campaign_id.in_(ids), *_BEST_CANDIDATE)
-            .subquery()
-        )
-        q = select(ranked).where(ranked.c.rank == 1)
         # As best_trial: a completed trial has all its executions.
-        return {r.campaign_id: _trial_row(r, r.executions_per_trial) for r in s.execute(q)}
+        return {r.campaign_id: _trial_row(r, r.executions_per_trial)
+                for r in s.execute(_BEST_OF_MANY, {"ids": list(ids)})}
 
     @staticmethod
     def _latest_validations(
@@ -667,20 +695,15 @@ class SqlStore(Store):
                     ) -> dict[tuple[str, str, str], int]:
         """Newest campaign id of ``kind`` per (system, context, objective) for the systems
         and contexts of ``rows``."""
-        pairs = {(c.system, c.context) for c in rows}
-        if not pairs:
+        keys = sorted({(c.system, c.context, o.value)
+                       for c in rows for o in objectives.Objective})
+        if not keys:
             return {}
-        q = (
-            select(CampaignModel.system, CampaignModel.context, CampaignModel.objective,
-                   func.max(CampaignModel.id))
-            .where(CampaignModel.kind == kind,
-                   CampaignModel.system.in_(sorted({p[0] for p in pairs})),
-                   CampaignModel.context.in_(sorted({p[1] for p in pairs})))
-            .group_by(CampaignModel.system, CampaignModel.context, CampaignModel.objective)
-        )
-        return {(system, context, objective): int(cid)
-                for system, context, objective, cid in s.execute(q)
-                if (system, context) in pairs}
+        params: dict[str, Any] = {"kind": kind}
+        for k, (system, context, objective) in enumerate(keys):
+            params.update({f"s{k}": system, f"c{k}": context, f"o{k}": objective})
+        return {keys[k]: int(cid) for k, cid in s.execute(_newest_statement(len(keys)), params)
+                if cid is not None}
 
     # -- trials -----------------------------------------------------------------------------
 

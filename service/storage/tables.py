@@ -119,6 +119,11 @@ class Base(DeclarativeBase):
 
 class CampaignModel(Base):
     __tablename__ = "campaigns"
+    __table_args__ = (
+        # The campaign list counts campaigns of a kind and finds the newest one per system,
+        # context and objective (its suggested comparisons) from this index alone.
+        Index("ix_campaigns_kind_target", "kind", "system", "context", "objective", "id"),
+    )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     name: Mapped[str] = mapped_column(String(200))

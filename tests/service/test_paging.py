@@ -130,7 +130,8 @@ def test_the_default_limit_is_stated_and_applied(client: TestClient, engine: Eng
     for k in range(paging.DEFAULT_LIMIT + 5):
         _campaign(engine.store, k)
     r = client.get("/api/campaigns")
-    assert len(r.json()) == paging.DEFAULT_LIMIT and r.headers["x-total-count"] == "105"
+    assert len(r.json()) == paging.DEFAULT_LIMIT
+    assert r.headers["x-total-count"] == str(paging.DEFAULT_LIMIT + 5)
     rest = client.get(_next(r) or "")
     assert len(rest.json()) == 5 and _next(rest) is None
     doc = client.get("/openapi.json").json()

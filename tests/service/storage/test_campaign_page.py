@@ -193,3 +193,34 @@ def test_statements_do_not_grow_with_the_campaigns(
     large = (cost(False), cost(True))
     assert small == large
     assert max(large) <= 12
+
+
+def test_an_upgraded_first_release_database_gets_the_list_index(db_url: str) -> None:
+    from sqlalchemy import create_engine, inspect
+
+    from tests.service.storage.schema_v0 import write_v0_database
+
+    write_v0_database(db_url)
+    store = SqlStore(db_url)
+    try:
+        engine = create_engine(db_url)
+        try:
+            names = {ix["name"] for ix in inspect(engine).get_indexes("campaigns")}
+        finally:
+            engine.dispose()
+        assert "ix_campaigns_kind_target" in names
+        page = store.campaign_page(10, newest_first=True, overview=True)
+        (item,) = page.items
+        assert item.campaign.name == "old" and item.best == store.best_trial(item.campaign.id)
+        assert page.newest == {("sim", "DNRC", item.campaign.objective): item.campaign.id}
+    finally:
+        store.close()
+    SqlStore(db_url).close()  # a second opening finds the index there and changes nothing
+
+
+def test_trials_page_by_seq_after_a_key(store: SqlStore, campaign: Callable[..., int]) -> None:
+    cid = campaign()
+    store.add_trials(cid, [([0.1 * k] * 6, {}) for k in range(5)])
+    assert [t.seq for t in store.list_trials(cid, after_seq=2, limit=2)] == [3, 4]
+    assert [t.seq for t in store.list_trials(cid, after_seq=5)] == []
+    assert [t.seq for t in store.list_trials(cid, after_seq=0)] == [1, 2, 3, 4, 5]
