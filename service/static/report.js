@@ -1,6 +1,9 @@
 /* APE Tuner report pages: draw the figures of the embedded report data, and while anything can
  * still change (flags.live), poll the REST API every 2 s and apply the new data without a
- * reload; pages with flags.poll (the campaign list) keep polling every 10 s when idle.
+ * reload; pages with flags.poll (the campaign list) keep polling every 10 s when idle. A page
+ * polls its own data only (urls.api: the campaign list, the page of campaigns it shows), and
+ * not at all while its tab is hidden (document.visibilityState): it polls once at once when
+ * shown again, then as before.
  *
  * The data (see service/report.py) carries every shown value pre-formatted in `display`;
  * elements say what they show:
@@ -14,7 +17,8 @@
  *   data-create-campaign       the form of POST /api/campaigns
  *   data-token                 the API token, kept in sessionStorage for the tab's session
  * window.apeReport tells tests when the figures are drawn (ready, readyAt = performance.now();
- * plotlyAt: when plotly.js was there to draw with).
+ * plotlyAt: when plotly.js was there to draw with), how many polls ran and whether polling
+ * waits for the tab to be shown (paused).
  */
 (function () {
   "use strict";
@@ -24,7 +28,7 @@
   var node = document.getElementById("report-data");
   var state = {
     ready: false, readyAt: null, startAt: performance.now(), plotlyAt: null, polls: 0,
-    errors: 0, data: null, polling: false
+    errors: 0, data: null, polling: false, paused: false
   };
   window.apeReport = state;
   if (!node) { state.ready = true; return; }
@@ -234,13 +238,23 @@
     });
   }
 
-  function schedule() {
+  function hidden() { return document.visibilityState === "hidden"; }
+
+  // At most one poll pending; none while the tab is hidden (visibilitychange resumes it).
+  function schedule(delay) {
     var d = state.data;
     var flags = d.flags || {};
     if (state.polling || !(flags.live || flags.poll) || !d.urls || !d.urls.api) { return; }
+    if (hidden()) { state.paused = true; return; }
     state.polling = true;
-    setTimeout(poll, flags.live ? POLL_MS : IDLE_POLL_MS);
+    setTimeout(poll, delay !== undefined ? delay : flags.live ? POLL_MS : IDLE_POLL_MS);
   }
+
+  document.addEventListener("visibilitychange", function () {
+    if (hidden() || !state.paused) { return; }
+    state.paused = false;
+    schedule(0);  // what it shows went stale while hidden
+  });
 
   // The campaign list binds existing rows only: when campaigns appear or go, reload it.
   function rowsChanged(d) {
@@ -249,6 +263,8 @@
   }
 
   function poll() {
+    // Hidden since this poll was scheduled: no request until the tab is shown again.
+    if (hidden()) { state.polling = false; state.paused = true; return; }
     fetch(state.data.urls.api, { cache: "no-store", headers: { Accept: "application/json" } })
       .then(function (r) { if (!r.ok) { throw new Error("HTTP " + r.status); } return r.json(); })
       .then(function (d) {

@@ -92,6 +92,18 @@ def api(site: Site, path: str, **params: Any) -> Any:
     return r.json()
 
 
+def api_all(site: Site, path: str) -> list[Any]:
+    """Every item of a paged REST list, following its ``Link: rel="next"`` headers."""
+    items: list[Any] = []
+    url: str | None = f"{path}?limit=1000"
+    while url is not None:
+        r = httpx.get(site.url + url, timeout=30)
+        r.raise_for_status()
+        items += r.json()
+        url = r.links.get("next", {}).get("url")
+    return items
+
+
 def number(text: str) -> float:
     """The first number in a page text ("12 / 24" -> 12)."""
     m = re.search(r"[-+−]?\d+(?:\.\d+)?(?:e[-+]?\d+)?", text)
@@ -101,7 +113,7 @@ def number(text: str) -> float:
 
 def rest_taus(site: Site, cid: int) -> dict[str, float]:
     """τ-b recomputed from the REST trial list, as the paper defines it."""
-    trials = [t for t in api(site, f"/api/campaigns/{cid}/trials")
+    trials = [t for t in api_all(site, f"/api/campaigns/{cid}/trials")
               if t["state"] == "completed" and not t["dropped"]]
     means = {f: np.array([t["metrics"][f] for t in trials]) for f in ("sse", "ape", "sol", "aol")}
     return analysis.taus(means)
@@ -112,7 +124,7 @@ def test_index_lists_campaigns_with_their_best_values(site: Site, page: Page,
     r = page.open(site.url + "/")
     assert r.status == 200
     page.shot(shots / "index.png")
-    for c in api(site, "/api/campaigns"):
+    for c in api_all(site, "/api/campaigns"):
         best = api(site, f"/api/campaigns/{c['id']}")["best"]
         shown = page.text(f"best-{c['id']}")
         if best is None:
@@ -133,7 +145,7 @@ def test_campaign_page_plots_and_numbers_match_the_api(site: Site, page: Page,
     assert r.status == 200
     page.shot(shots / "campaign-ape.png")
     c = api(site, f"/api/campaigns/{cid}")
-    trials = [t for t in api(site, f"/api/campaigns/{cid}/trials") if t["state"] == "completed"]
+    trials = [t for t in api_all(site, f"/api/campaigns/{cid}/trials") if t["state"] == "completed"]
     kept = [t for t in trials if not t["dropped"]]
     n_exec = c["executions_per_trial"]
 
@@ -483,7 +495,7 @@ def test_hover_shows_theta_and_a_click_opens_the_trial(site: Site, page: Page,
                                                         shots: Path) -> None:
     cid = site.ids["ape"]
     page.open(f"{site.url}/campaigns/{cid}")
-    trials = {t["id"]: t for t in api(site, f"/api/campaigns/{cid}/trials")}
+    trials = {t["id"]: t for t in api_all(site, f"/api/campaigns/{cid}/trials")}
     for name in ("convergence", "ape_sse"):
         x, y = _point_centre(page, name)
         page.page.mouse.move(x, y)
@@ -518,7 +530,7 @@ def test_trials_table_sorts_filters_and_pages_a_thousand_trials(site: Site, page
                                                                 shots: Path) -> None:
     cid = site.ids["big"]
     page.open(f"{site.url}/campaigns/{cid}")
-    rest = api(site, f"/api/campaigns/{cid}/trials")
+    rest = api_all(site, f"/api/campaigns/{cid}/trials")
     table = page.page.locator('[data-testid="trials-table"]')
     body = table.locator("tbody tr")
     assert body.count() == 50  # one page
@@ -558,7 +570,7 @@ def test_trials_table_sorts_filters_and_pages_a_thousand_trials(site: Site, page
 
 def test_unknown_trials_give_a_404_page(site: Site, page: Page) -> None:
     ape, sse = site.ids["ape"], site.ids["sse"]
-    other = api(site, f"/api/campaigns/{sse}/trials")[0]["id"]
+    other = api_all(site, f"/api/campaigns/{sse}/trials")[0]["id"]
     for url in (f"/campaigns/{ape}/trials/{other}", f"/campaigns/{ape}/trials/x",
                 f"/campaigns/{ape}/trials/99999999"):
         r = page.open(site.url + url, ready=False)
@@ -584,13 +596,13 @@ def test_the_form_creates_a_campaign_and_its_page_cancels_it(site: Site, page: P
     error.wait_for(timeout=10_000)
     assert "integer" in error.inner_text().lower()
     page.shot(shots / "index-form-error.png")
-    before = {c["id"] for c in api(site, "/api/campaigns")}
+    before = {c["id"] for c in api_all(site, "/api/campaigns")}
     form.locator('[name="budget"]').fill("7")
     form.locator('[name="seed"]').fill("42")
     with page.page.expect_navigation(timeout=10_000):
         page.page.locator('[data-testid="create"]').click()
     page.page.wait_for_function("window.apeReport && window.apeReport.ready", timeout=20_000)
-    created = [c for c in api(site, "/api/campaigns") if c["id"] not in before]
+    created = [c for c in api_all(site, "/api/campaigns") if c["id"] not in before]
     assert len(created) == 1
     c = created[0]
     assert page.page.url.endswith(f"/campaigns/{c['id']}")
