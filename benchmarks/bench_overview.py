@@ -14,7 +14,7 @@ connection, for the overview's first page, a page deep in the list, the index pa
 ``/api/campaigns``. Baselines measured in the same run:
 
 * ``bare_select``: the page's campaign rows alone, ``SELECT ... FROM campaigns WHERE kind =
-  'tuning' ORDER BY id DESC LIMIT 100`` on the store's connection pool (no HTTP): the floor;
+  'tuning' ORDER BY id DESC LIMIT 50`` (a page) on the store's connection pool (no HTTP);
 * ``health``: ``GET /api/health`` (HTTP round trip and a ``SELECT 1``);
 * ``legacy_overview``: the old overview's database work in-process (``Engine.list_campaigns``,
   a best-trial query per campaign, then ``Engine.get_validation`` per campaign), timed
@@ -38,7 +38,7 @@ import numpy as np
 from bench_store import DEFAULT_PG, database, measure, serve
 from sqlalchemy import insert, select, text
 
-from service import report
+from service import paging, report
 from service.engine import Engine
 from service.settings import Settings
 from service.storage import SqlStore
@@ -138,8 +138,9 @@ def legacy_overview(engine: Engine) -> int:
     return len(views)
 
 
-def timed(fn: Any, repeats: int) -> dict[str, float]:
-    fn()  # warm-up
+def timed(fn: Any, repeats: int, *, warm_up: bool = True) -> dict[str, float]:
+    if warm_up:
+        fn()
     times = []
     for _ in range(repeats):
         t = time.perf_counter()
@@ -160,16 +161,18 @@ def run(backend: str, args: argparse.Namespace) -> dict[str, Any]:
             fill_s = time.perf_counter() - t
             engine = Engine(store, Settings(database_url=url))
             page = (select(CampaignModel.__table__).where(CampaignModel.kind == "tuning")
-                    .order_by(CampaignModel.id.desc()).limit(100))
+                    .order_by(CampaignModel.id.desc()).limit(paging.DEFAULT_LIMIT))
 
             def bare() -> None:
                 with store.db.read() as s:
-                    assert len(s.execute(page).all()) == 100
+                    assert len(s.execute(page).all()) == paging.DEFAULT_LIMIT
 
             in_process = {
                 "bare_select": timed(bare, args.requests),
                 "index_report": timed(lambda: report.index_report(engine), args.requests),
-                "legacy_overview": timed(lambda: legacy_overview(engine), args.legacy_repeats),
+                # Warmed by the runs above; each of its runs takes seconds.
+                "legacy_overview": timed(lambda: legacy_overview(engine), args.legacy_repeats,
+                                         warm_up=False),
             }
         finally:
             store.close()
@@ -177,9 +180,10 @@ def run(backend: str, args: argparse.Namespace) -> dict[str, Any]:
         with serve(settings) as base, httpx.Client(base_url=base, timeout=120) as client:
             first = client.get("/api/overview")
             data = first.json()
-            assert len(data["campaigns"]) == 100 and data["page"]["total"] == args.campaigns
+            assert len(data["campaigns"]) == paging.DEFAULT_LIMIT
+            assert data["page"]["total"] == args.campaigns
             deep = "/api/overview"
-            for _ in range(args.campaigns // 200):  # halfway down the list
+            for _ in range(args.campaigns // (2 * paging.DEFAULT_LIMIT)):  # halfway down
                 deep = first.links["next"]["url"]
                 first = client.get(deep)
             http = {

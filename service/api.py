@@ -13,6 +13,10 @@ and ``/api/compare``. Validations (``POST /api/campaigns/{id}/validate``,
 ``GET /api/campaigns/{id}/validation``) re-run a finished campaign's best θ on agents with
 ground truth (``Engine.validate_campaign``).
 
+Lists page one way (``service.paging``): ``limit`` (default 50, at most 1000) and an opaque
+``cursor``; the body is the array of items, ``Link: <...>; rel="next"`` names the next page and
+``X-Total-Count`` the list's length. ``/api/overview`` pages the campaign list the same way.
+
 Errors: 422 for an invalid request (pydantic's shape, ``loc`` names the field), 404 for an unknown
 campaign or trial id, 409 for cancelling a finished campaign or validating one that cannot be
 (still running, nothing to validate, no agent with ground truth), 401 for a missing or wrong token
