@@ -77,6 +77,7 @@ from typing import TYPE_CHECKING, Any, Literal
 from robot_agent.contract.messages import Capabilities
 from service.storage.records import (
     AgentRow,
+    CampaignPage,
     CampaignRow,
     ConflictRow,
     ExecutionRow,
@@ -169,6 +170,26 @@ class Store(ABC):
         """
 
     @abstractmethod
+    def campaign_page(
+        self,
+        limit: int,
+        *,
+        after: int | None = None,
+        newest_first: bool = False,
+        kind: str = "tuning",
+        overview: bool = False,
+    ) -> CampaignPage:
+        """Up to ``limit`` campaigns of ``kind`` with their trial counts and best trial (as
+        ``trial_counts`` and ``best_trial`` give them), by id: ascending, or descending with
+        ``newest_first``; ``after`` is the last id of the previous page (keyset paging: a
+        campaign created meanwhile never shifts a page). ``overview=True`` adds each one's
+        latest validation with its trial and executions, and ``CampaignPage.newest``.
+
+        The number of statements is fixed: it grows neither with the page nor with the
+        campaigns stored (the index page polls this).
+        """
+
+    @abstractmethod
     def trial_counts(self, campaign_ids: Iterable[int] | None = None) -> dict[int, TrialCounts]:
         """Trial counts per campaign (every requested id present, zeros if it has none)."""
 
@@ -222,8 +243,10 @@ class Store(ABC):
         order: Literal["seq", "completion"] = "seq",
         offset: int = 0,
         limit: int | None = None,
+        after_seq: int | None = None,
     ) -> list[TrialRow]:
-        """Trials of a campaign (NotFound if it does not exist), by seq or completion order."""
+        """Trials of a campaign (NotFound if it does not exist), by seq or completion order;
+        ``after_seq``: only those with a higher seq (keyset paging, with ``order="seq"``)."""
 
     @abstractmethod
     def best_trial(self, campaign_id: int) -> TrialRow | None:

@@ -19,6 +19,7 @@ loses nothing:
    no existing table changes: ``create_all`` makes it, the step only checks it is there.
 7. ``agents.presence_at`` (liveliness confirmations, ``service.identity``); the
    ``agent_credentials`` table is new, so ``create_all`` makes it.
+8. the index ``ix_campaigns_kind_target`` (the paged campaign list, ``Store.campaign_page``).
 
 Two servers starting on one PostgreSQL database serialise the upgrade on an advisory lock;
 SQLite writers of one process share the file's lock, and each step's ``ALTER`` is checked
@@ -114,8 +115,13 @@ def _add_agent_presence(conn: Connection, sqlite: bool) -> None:
                              + ("DATETIME" if sqlite else "TIMESTAMP WITH TIME ZONE"))
 
 
+def _add_campaign_list_index(conn: Connection, sqlite: bool) -> None:
+    conn.exec_driver_sql("CREATE INDEX IF NOT EXISTS ix_campaigns_kind_target "
+                         "ON campaigns (kind, system, context, objective, id)")
+
+
 STEPS = (_add_validation_columns, _metrics_as_json, _widen_system, _add_campaign_options,
-         _add_failures, _add_conflicts_table, _add_agent_presence)
+         _add_failures, _add_conflicts_table, _add_agent_presence, _add_campaign_list_index)
 
 
 def create_schema(db: Database) -> None:

@@ -10,10 +10,11 @@ import uuid
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from datetime import datetime, timedelta
+from functools import lru_cache
 from typing import Any, Literal, TypeVar
 
 import numpy as np
-from sqlalchemy import bindparam, case, func, insert, select, update
+from sqlalchemy import bindparam, case, func, insert, literal, select, union_all, update
 from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import Session
 
@@ -35,7 +36,9 @@ from service.storage.records import (
     TUNING,
     VALIDATION,
     AgentRow,
+    CampaignPage,
     CampaignRow,
+    CampaignSummary,
     Conflict,
     ConflictRow,
     ExecutionRow,
@@ -188,6 +191,53 @@ _END_TRIAL_LEASES = (
     .where(_LEASES.c.trial_id == bindparam("b_trial_id"), _LEASES.c.active.is_(True))
     .values(active=False, ended_at=bindparam("b_now"), end_reason="completed")
 )
+
+
+#: Which trials can be a campaign's best (``Store.best_trial``)...
+_BEST_CANDIDATE = (TrialModel.state == "completed", TrialModel.dropped.is_(False),
+                   TrialModel.objective_value.is_not(None))
+
+
+def _best_order() -> tuple[Any, ...]:
+    """... and their order, best first (the statement joins the trial's campaign). One order
+    whatever the objective: the key flips sign for maximised ones; ties go to the trial
+    completed first."""
+    value = TrialModel.objective_value
+    maximised = [o.value for o in objectives.Objective if o.maximise]
+    key = case((CampaignModel.objective.in_(maximised), -value), else_=value)
+    return key, TrialModel.completed_at, TrialModel.id
+
+
+def _best_of_many() -> Any:
+    """The best trial of each campaign in ``ids``: candidates ranked per campaign on narrow
+    rows (id and rank), then only the winners read in full."""
+    ranked = (
+        select(TrialModel.id.label("trial_id"), CampaignModel.executions_per_trial,
+               func.row_number().over(partition_by=TrialModel.campaign_id,
+                                      order_by=_best_order()).label("rank"))
+        .join(CampaignModel, CampaignModel.id == TrialModel.campaign_id)
+        .where(TrialModel.campaign_id.in_(bindparam("ids", expanding=True)), *_BEST_CANDIDATE)
+        .subquery()
+    )
+    return (select(_TRIALS, ranked.c.executions_per_trial)
+            .join(ranked, ranked.c.trial_id == _TRIALS.c.id).where(ranked.c.rank == 1))
+
+
+_BEST_OF_MANY = _best_of_many()
+
+
+@lru_cache(maxsize=64)
+def _newest_statement(n: int) -> Any:
+    """``n`` lookups of the newest campaign id of a kind, system, context and objective, each
+    an index seek (``ix_campaigns_kind_target``), in one statement: a GROUP BY would read every
+    campaign of the page's systems. Row ``(k, id)`` answers lookup ``k`` (id NULL: none)."""
+    c = CampaignModel.__table__.c
+    return union_all(*(
+        select(literal(k).label("k"), func.max(c.id).label("id"))
+        .where(c.kind == bindparam("kind"), c.system == bindparam(f"s{k}"),
+               c.context == bindparam(f"c{k}"), c.objective == bindparam(f"o{k}"))
+        for k in range(n)
+    ))
 
 
 # -- SQL implementation ---------------------------------------------------------------------
@@ -650,6 +700,112 @@ class SqlStore(Store):
                 acc.setdefault(cid, {})["conflicts"] = int(n)
         return {cid: TrialCounts(**d) for cid, d in acc.items()}
 
+    def campaign_page(
+        self,
+        limit: int,
+        *,
+        after: int | None = None,
+        newest_first: bool = False,
+        kind: str = TUNING,
+        overview: bool = False,
+    ) -> CampaignPage:
+        if isinstance(limit, bool) or not isinstance(limit, int) or limit < 1:
+            raise ValueError(f"limit must be an integer >= 1, got {limit!r}")
+        campaigns = CampaignModel.__table__
+        # The count rides along (an uncorrelated subquery: evaluated once, from the index).
+        total_q = (select(func.count()).select_from(campaigns)
+                   .where(campaigns.c.kind == kind).scalar_subquery())
+        q = select(campaigns, total_q.label("total")).where(campaigns.c.kind == kind)
+        if after is not None:
+            q = q.where(campaigns.c.id < after if newest_first else campaigns.c.id > after)
+        # One row beyond the page says whether another page follows.
+        q = q.order_by(campaigns.c.id.desc() if newest_first else campaigns.c.id).limit(limit + 1)
+        with self.db.read() as s:
+            found = s.execute(q).all()
+            total = int(found[0].total) if found else int(s.scalar(total_q.element) or 0)
+            rows = [_campaign_row(r) for r in found[:limit]]
+            more = len(found) > limit
+            ids = [c.id for c in rows]
+            best = self._best_trials(s, ids)
+            validations: dict[int, CampaignRow] = {}
+            v_trials: dict[int, list[TrialRow]] = {}
+            v_execs: dict[int, list[ExecutionRow]] = {}
+            newest: dict[tuple[str, str, str], int] = {}
+            if overview:
+                validations, v_trials, v_execs = self._latest_validations(s, ids)
+                newest = self._newest_ids(s, kind, rows)
+        counts = self.trial_counts(ids)  # its own session: an in-memory SQLite reads one at a time
+        items = []
+        for c in rows:
+            v = validations.get(c.id)
+            items.append(CampaignSummary(
+                campaign=c, counts=counts.get(c.id, TrialCounts()), best=best.get(c.id),
+                validation=v,
+                validation_trials=tuple(v_trials.get(v.id, ())) if v else (),
+                validation_executions=tuple(v_execs.get(v.id, ())) if v else (),
+            ))
+        return CampaignPage(items=items, total=total, more=more, newest=newest)
+
+    @staticmethod
+    def _best_trials(s: Session, ids: Sequence[int]) -> dict[int, TrialRow]:
+        """``best_trial`` of many campaigns in one statement (a window over their trials)."""
+        # As best_trial: a completed trial has all its executions.
+        return {r.campaign_id: _trial_row(r, r.executions_per_trial)
+                for r in s.execute(_BEST_OF_MANY, {"ids": list(ids)})}
+
+    @staticmethod
+    def _latest_validations(
+        s: Session, ids: Sequence[int]
+    ) -> tuple[dict[int, CampaignRow], dict[int, list[TrialRow]], dict[int, list[ExecutionRow]]]:
+        """The newest validation of each of ``ids``, with its trials and executions: three
+        statements for any number of campaigns."""
+        campaigns = CampaignModel.__table__
+        latest = (
+            select(campaigns.c.parent_id, func.max(campaigns.c.id).label("vid"))
+            .where(campaigns.c.kind == VALIDATION, campaigns.c.parent_id.in_(ids))
+            .group_by(campaigns.c.parent_id)
+            .subquery()
+        )
+        found = {r.parent_id: _campaign_row(r) for r in s.execute(
+            select(campaigns).join(latest, latest.c.vid == campaigns.c.id))}
+        vids = [v.id for v in found.values()]
+        trials: dict[int, list[TrialRow]] = {}
+        execs: dict[int, list[ExecutionRow]] = {}
+        if not vids:
+            return found, trials, execs
+        n_done: dict[int, int] = {}
+        for r in s.execute(
+            select(ExecutionModel.__table__, TrialModel.campaign_id)
+            .join(TrialModel, TrialModel.id == ExecutionModel.trial_id)
+            .where(TrialModel.campaign_id.in_(vids))
+            .order_by(ExecutionModel.trial_id, ExecutionModel.index)
+        ):
+            n_done[r.trial_id] = n_done.get(r.trial_id, 0) + 1
+            execs.setdefault(r.campaign_id, []).append(ExecutionRow(
+                id=r.id, trial_id=r.trial_id, index=r.exec_index, metrics=dict(r.metrics or {}),
+                agent=r.agent, job_id=r.job_id, started_at=r.started_at,
+                finished_at=r.finished_at, recorded_at=r.recorded_at,
+            ))
+        for r in s.execute(select(TrialModel.__table__).where(TrialModel.campaign_id.in_(vids))
+                           .order_by(TrialModel.seq)):
+            trials.setdefault(r.campaign_id, []).append(_trial_row(r, n_done.get(r.id, 0)))
+        return found, trials, execs
+
+    @staticmethod
+    def _newest_ids(s: Session, kind: str, rows: Sequence[CampaignRow]
+                    ) -> dict[tuple[str, str, str], int]:
+        """Newest campaign id of ``kind`` per (system, context, objective) for the systems
+        and contexts of ``rows``."""
+        keys = sorted({(c.system, c.context, o.value)
+                       for c in rows for o in objectives.Objective})
+        if not keys:
+            return {}
+        params: dict[str, Any] = {"kind": kind}
+        for k, (system, context, objective) in enumerate(keys):
+            params.update({f"s{k}": system, f"c{k}": context, f"o{k}": objective})
+        return {keys[k]: int(cid) for k, cid in s.execute(_newest_statement(len(keys)), params)
+                if cid is not None}
+
     # -- trials -----------------------------------------------------------------------------
 
     def add_trials(
@@ -768,6 +924,7 @@ class SqlStore(Store):
         order: Literal["seq", "completion"] = "seq",
         offset: int = 0,
         limit: int | None = None,
+        after_seq: int | None = None,
     ) -> list[TrialRow]:
         counts = (
             select(ExecutionModel.trial_id.label("trial_id"), func.count().label("n"))
@@ -787,6 +944,8 @@ class SqlStore(Store):
         )
         if states is not None:
             q = q.where(TrialModel.state.in_(list(states)))
+        if after_seq is not None:
+            q = q.where(TrialModel.seq > int(after_seq))
         if order == "completion":
             q = q.order_by(TrialModel.completed_at.is_(None), TrialModel.completed_at,
                            TrialModel.id)
@@ -801,17 +960,12 @@ class SqlStore(Store):
             return [_trial_row(r, r.n_done, r.n_conflicts) for r in s.execute(q)]
 
     def best_trial(self, campaign_id: int) -> TrialRow | None:
-        value = TrialModel.objective_value
-        maximised = [o.value for o in objectives.Objective if o.maximise]
-        # One query whatever the objective: the sort key flips sign for maximised ones.
-        key = case((CampaignModel.objective.in_(maximised), -value), else_=value)
         q = (
             select(TrialModel.__table__, CampaignModel.executions_per_trial,
                    _N_CONFLICTS.label("n_conflicts"))
             .join(CampaignModel, CampaignModel.id == TrialModel.campaign_id)
-            .where(TrialModel.campaign_id == campaign_id, TrialModel.state == "completed",
-                   TrialModel.dropped.is_(False), value.is_not(None))
-            .order_by(key, TrialModel.completed_at, TrialModel.id)
+            .where(TrialModel.campaign_id == campaign_id, *_BEST_CANDIDATE)
+            .order_by(*_best_order())
             .limit(1)
         )
         with self.db.read() as s:
