@@ -8,7 +8,10 @@ the filter and SSE work on the body velocity (paper Sec. IV-B: mocap poses diffe
   generalisation of :func:`perception.mocap.body_velocity_from_poses` (same result on the same
   input with ``rate=10``);
 * :func:`body_twist` — positions and unit quaternions ``[qx, qy, qz, qw]`` -> the body twist
-  ``[vx, vy, vz, wx, wy, wz]``.
+  ``[vx, vy, vz, wx, wy, wz]``;
+* :func:`integrate_planar` and :func:`integrate_twist` — the inverse of the two with
+  ``method="midpoint"``: body velocities over consecutive intervals -> poses (the filter's
+  estimate as a trajectory for ``evo``).
 
 Between consecutive (kept) samples ``k`` and ``k+1``, ``dt = t[k+1] - t[k]``, with the relative
 rotation ``R_k^T R_{k+1} = exp(phi)`` (``phi`` the rotation vector, angle at most π) and the
@@ -114,6 +117,74 @@ def body_twist(
         lin = _inverse_left_jacobian(phi, dp_body)
     twist = np.hstack([lin, phi]) / dt[:, None]
     return ts[:-1] + 0.5 * dt, twist
+
+
+def integrate_planar(
+    t: np.ndarray, v: np.ndarray, start: np.ndarray | None = None
+) -> np.ndarray:
+    """Planar poses from body velocities, the inverse of :func:`planar_body_velocity`
+    (midpoint): ``v[k]`` (K, 3) ``[vx, vy, omega]`` (m/s, m/s, rad/s) is the velocity over
+    ``[t[k], t[k+1]]``, ``t`` (K+1,) s strictly increasing; ``start`` ``[x, y, yaw]`` (default
+    the origin facing +x). Returns poses (K+1, 3) ``[x, y, yaw]`` (m, m, rad, yaw unwrapped):
+    ``yaw[k+1] = yaw[k] + omega dt`` and the displacement is ``[vx, vy] dt`` turned by the
+    midpoint heading."""
+    t, v = _check_intervals(t, v, 3)
+    p0 = np.zeros(3) if start is None else np.asarray(start, dtype=float).reshape(3)
+    dt = np.diff(t)
+    yaw = p0[2] + np.concatenate([[0.0], np.cumsum(v[:, 2] * dt)])
+    mid = yaw[:-1] + 0.5 * v[:, 2] * dt
+    c, s = np.cos(mid), np.sin(mid)
+    dx = (c * v[:, 0] - s * v[:, 1]) * dt
+    dy = (s * v[:, 0] + c * v[:, 1]) * dt
+    x = p0[0] + np.concatenate([[0.0], np.cumsum(dx)])
+    y = p0[1] + np.concatenate([[0.0], np.cumsum(dy)])
+    return np.stack([x, y, yaw], axis=-1)
+
+
+def integrate_twist(
+    t: np.ndarray,
+    twist: np.ndarray,
+    position: np.ndarray | None = None,
+    orientation: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """6-DoF poses from body twists, the inverse of :func:`body_twist` (midpoint):
+    ``twist[k]`` (K, 6) ``[vx, vy, vz, wx, wy, wz]`` (m/s, rad/s, body frame) over
+    ``[t[k], t[k+1]]``, ``t`` (K+1,) s. Starts at ``position`` (3,) m and ``orientation``
+    (4,) xyzw (default: the identity). ``R[k+1] = R[k] exp(w dt)``, ``p[k+1] = p[k] +
+    R[k] exp(w dt / 2) v dt``. Returns positions (K+1, 3) and unit quaternions (K+1, 4)."""
+    t, twist = _check_intervals(t, twist, 6)
+    p = np.zeros(3) if position is None else np.asarray(position, dtype=float).reshape(3)
+    q = (np.array([0.0, 0.0, 0.0, 1.0]) if orientation is None
+         else normalize_quaternions(np.asarray(orientation, dtype=float).reshape(1, 4))[0])
+    dt = np.diff(t)[:, None]
+    phi = twist[:, 3:] * dt
+    steps = quat_from_rotation_vector(phi)
+    half = quat_from_rotation_vector(0.5 * phi)
+    positions, quats = [p], [q]
+    # sequential by nature (each step turns by the attitude so far); ~2 µs per pose
+    for k in range(len(phi)):
+        mid = quat_multiply(q, half[k])
+        p = p + quat_to_matrix(mid) @ (twist[k, :3] * dt[k, 0])
+        q = quat_multiply(q, steps[k])
+        q = q / np.linalg.norm(q)
+        positions.append(p)
+        quats.append(q)
+    return np.array(positions), np.array(quats)
+
+
+def _check_intervals(t: np.ndarray, v: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
+    t = np.asarray(t, dtype=float)
+    v = np.asarray(v, dtype=float)
+    if t.ndim != 1 or len(t) < 1:
+        raise ValueError(f"times must be a non-empty 1-D array, got shape {t.shape}")
+    if v.shape != (len(t) - 1, width):
+        raise ValueError(f"velocities must have shape ({len(t) - 1}, {width}) for {len(t)} "
+                         f"times, got {v.shape}")
+    if not np.isfinite(t).all() or not np.isfinite(v).all():
+        raise ValueError("times and velocities must be finite")
+    if (np.diff(t) <= 0).any():
+        raise ValueError("times must increase strictly")
+    return t, v
 
 
 def normalize_quaternions(q: np.ndarray) -> np.ndarray:

@@ -33,6 +33,10 @@ A robot the product does not simulate is tuned by a command line (``apetune agen
 5. puts the velocities on the filter clock (``spec.filter.rate_hz``, starting at the first
    odometry time), runs the AKF with ``spec.filter.akf_config()`` and scores the whole
    execution with :func:`perception.metrics.compute_metrics`. SSE is NaN without ground truth.
+   With ``keep_outputs`` the work folder also keeps ``filter.tum``: the filter's estimate (its
+   posterior velocity integrated into poses from the origin, :mod:`tuner.trajectories`) on the
+   odometry's clock, to compare with ``evo_ape``/``evo_traj`` against the program's own
+   ``out/odometry.tum`` or the ground truth.
 
 Ground truth, when given, is either a file (:class:`~pathlib.Path`; placeholders allowed in the
 path, e.g. ``mocap/{context}-{seed}.tum``) or a second command (a ``str``, same placeholders;
@@ -76,7 +80,14 @@ from perception.odometry import observations_on_clock
 from perception.poses import body_twist, planar_body_velocity
 from robot_agent.backends import RobotBackend
 from robot_agent.contract.messages import Capabilities
-from tuner.formats import Trajectory, VelocityTrack, read_euroc, read_tum, read_velocity_csv
+from tuner.formats import (
+    Trajectory,
+    VelocityTrack,
+    read_euroc,
+    read_tum,
+    read_velocity_csv,
+    write_tum,
+)
 from tuner.formats.bags import ODOMETRY, POSE_STAMPED, read_odometry, read_poses, topics
 
 if TYPE_CHECKING:
@@ -89,6 +100,8 @@ TAIL_BYTES = 2048
 #: What the program may write to ``{out}`` (the discovery rule, see the module doc).
 ODOMETRY_NAMES: tuple[str, ...] = ("odometry.tum", "odometry.csv", "odometry")
 TRUTH_NAMES: tuple[str, ...] = ("ground_truth.tum", "ground_truth.csv", "ground_truth")
+#: With ``keep_outputs``: the filter's estimate (TUM poses), next to ``out/`` in the work folder.
+FILTER_NAME = "filter.tum"
 #: Longest execution (s) accepted: a guard against nanosecond stamps read as seconds.
 MAX_DURATION_S = 3600.0
 #: Largest text output read (an hour of 200 Hz TUM poses is ~70 MiB).
@@ -263,8 +276,10 @@ class CommandBackend(RobotBackend):
                 "(no observation)", _tail(log), code="no_observation",
             )
         truth = self._truth(work, fields) if self.has_ground_truth else None
+        # A kept folder also holds the filter's estimate, for evo next to the program's own
+        keep = work / FILTER_NAME if self.keep_outputs is not None else None
         try:
-            return self._score(vel, truth)
+            return self._score(vel, truth, keep)
         except ExecutionFailed as exc:
             raise ExecutionFailed(exc.reason, _tail(log), code=exc.code) from None
 
@@ -290,7 +305,11 @@ class CommandBackend(RobotBackend):
             reason = f"ground truth: {exc.reason}"
             raise ExecutionFailed(reason, tail, code="ground_truth") from None
 
-    def _score(self, vel: VelocityTrack, truth: VelocityTrack | None) -> dict[str, float]:
+    def _score(
+        self, vel: VelocityTrack, truth: VelocityTrack | None, keep: Path | None = None
+    ) -> dict[str, float]:
+        """Metrics of the odometry ``vel`` (and SSE against ``truth``); with ``keep`` also the
+        filter's estimate as TUM poses there (times on the odometry's clock)."""
         t0 = float(vel.t[0])
         dt = self.akf.dt
         span = float(_relative(vel.t[-1:], t0)[0])
@@ -304,6 +323,11 @@ class CommandBackend(RobotBackend):
         # rounding, enough to push an observation onto the next filter step.
         obs, mask = observations_on_clock(_relative(vel.t, t0), vel.v, clock)
         trace = run_akf(obs[None], mask[None], self.akf)
+        if keep is not None:
+            from tuner.trajectories import filter_trajectory  # only for kept folders
+
+            write_tum(keep, filter_trajectory(clock, trace.x[0], t0),
+                      comment="the AKF's estimate of the odometry next to it (apetune)")
         if truth is None:
             return compute_metrics(clock, trace).row(0)
         tt = _relative(truth.t, t0)

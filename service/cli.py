@@ -133,6 +133,32 @@ RecordingsOpt = Annotated[
 ]
 AkfOpt = Annotated[str, typer.Option(help="filter preset: default (this product's) or paper "
                                          "(Eqs. 11-12 as printed)")]
+TrajectoriesOpt = Annotated[
+    Path | None,
+    typer.Option(metavar="DIR", help="vo/lo: write the best trial's trajectories here as TUM "
+                 "(the filter's estimate, the odometry, the ground truth; for evo_ape)"),
+]
+
+
+def _trajectories_folder(sys_: Any, folder: Path | None) -> Path | None:
+    """Check ``--export-trajectories`` before the work: an odometry system and a writable
+    folder."""
+    if folder is None:
+        return None
+    from tuner.odometry import OdometrySystem
+
+    if not isinstance(sys_, OdometrySystem):
+        raise ValueError(f"--export-trajectories needs an odometry system (vo, lo), not "
+                         f"{sys_.name}: it has no trajectory")
+    return prepare_output(folder, directory=True)
+
+
+def _export_trajectories(sys_: Any, params: dict, folder: Path, label: str) -> None:
+    from tuner.trajectories import export_trajectories
+
+    written = export_trajectories(sys_, params, folder, label=label)
+    Console().print(f"wrote {len(written)} TUM files to {folder} (evo_ape tum "
+                    f"{folder}/execution-000.truth.tum {folder}/execution-000.filter.tum -a)")
 
 
 @app.command()
@@ -148,6 +174,7 @@ def study(
     seed: int = 0,
     resamples: Annotated[int, typer.Option(help="bootstrap resamples per N")] = 100,
     akf: AkfOpt = "default",
+    export_trajectories: TrajectoriesOpt = None,
 ) -> None:
     """Run the paper's protocol (Sec. IV-D) and its analyses (Sec. IV-E)."""
     from service import figures
@@ -159,6 +186,7 @@ def study(
         check_protocol(trials, local_trials, executions)
         sys_ = _system(system, model, context, recordings, akf)
         prepare_output(out, directory=True)
+        trajectories = _trajectories_folder(sys_, export_trajectories)
         total = trials + local_trials
         with progress_bar(f"study {sys_.label}", total) as update:
             result = run_study(
@@ -175,6 +203,10 @@ def study(
         figures.tau_vs_n(summary["bootstrap"], out / "tau_vs_n.png", title)
         figures.partition(summary["partition"], out / "partition.png", title)
     _print_study(summary, out)
+    if trajectories is not None and summary["best_trial"]:
+        with user_errors():
+            _export_trajectories(sys_, summary["best_trial"]["params"], trajectories,
+                                 f"study's best trial #{summary['best_trial']['index']} by SSE")
 
 
 def _write_trials_csv(path: Path, result) -> None:
@@ -296,6 +328,7 @@ def tune(
     validate: Annotated[int, typer.Option(help="fresh executions to validate the best θ")] = 50,
     acquisition: Annotated[str | None, typer.Option(help="gp-bo: EI, gp_hedge or LCB")] = None,
     json_path: Annotated[Path | None, typer.Option("--json", help="write the result here")] = None,
+    export_trajectories: TrajectoriesOpt = None,
 ) -> None:
     """Tune in-process: a campaign of BUDGET trials, then validate the best θ with SSE."""
     from perception.metrics import METRICS
@@ -336,6 +369,7 @@ def tune(
         make_strategy(strategy, seed, sys_.space.dim, **options)
         if json_path:
             prepare_output(json_path)
+        trajectories = _trajectories_folder(sys_, export_trajectories)
         start = time.perf_counter()
         with progress_bar(f"tune {sys_.label} by {obj.value}", budget) as update:
             campaign = tuning.run_campaign(
@@ -397,6 +431,10 @@ def tune(
     if base is not None:
         for line in _baseline_lines(base, best, base_check, check):
             out.print(line)
+    if trajectories is not None:
+        with user_errors():
+            _export_trajectories(sys_, payload["best"]["params"], trajectories,
+                                 f"best trial of a {obj.value} campaign")
 
 
 def _baseline_lines(base: Any, best: Any, base_check: Any, check: Any) -> list[str]:

@@ -228,22 +228,33 @@ def _report_from_url(url: str, campaign: int, compare: int | None, margin: float
 
 def export(
     campaign: Annotated[int, typer.Option(help="campaign id", min=1)],
-    format: Annotated[str, typer.Option(help="json, yaml, or ros2 (a parameters file for "
-                                        "'ros2 param load')")] = "json",
+    format: Annotated[str, typer.Option(help="json, yaml, ros2 (a parameters file for "
+                                        "'ros2 param load'), or tum (the best trial's "
+                                        "trajectories, replayed from --recordings)")] = "json",
     node: Annotated[str | None, typer.Option(help="ros2: the node [default: /<system>_node]")
                     ] = None,
-    out: Annotated[Path | None, typer.Option(help="write here [default: stdout]")] = None,
+    out: Annotated[Path | None, typer.Option(help="write here [default: stdout]; tum: a "
+                                             "folder")] = None,
+    recordings: Annotated[Path | None, typer.Option(
+        metavar="DIR", help="tum: the recordings the campaign's replay agent ran (vo/lo)")
+    ] = None,
     db: Annotated[str | None, typer.Option(help="read this database [default: "
                                            "APETUNE_DATABASE_URL or ./data/…]")] = None,
     url: Annotated[str | None, typer.Option(help="or ask this running server")] = None,
 ) -> None:
-    """Export a campaign's best parameters in physical units, as the robot wants them."""
+    """Export a campaign's best parameters in physical units, as the robot wants them, or
+    (--format tum) the best trial's trajectories for evo."""
     from service import report as rep
 
     if db and url:
         raise fail("give --db or --url, not both")
-    if format not in ("json", "yaml", "ros2"):
-        raise fail(f"--format must be json, yaml or ros2, not {format!r}")
+    if format not in ("json", "yaml", "ros2", "tum"):
+        raise fail(f"--format must be json, yaml, ros2 or tum, not {format!r}")
+    if format == "tum":
+        _export_tum(campaign, recordings, out, db, url)
+        return
+    if recordings is not None:
+        raise fail("--recordings goes with --format tum")
     if out is not None:
         try:
             prepare_output(out)
@@ -267,6 +278,57 @@ def export(
     except OSError as exc:
         raise fail(f"cannot write {out}: {exc.strerror or exc}", 1) from None
     print(f"wrote {out}: the best parameters of campaign {campaign} ({format})", file=sys.stderr)
+
+
+def _export_tum(campaign: int, recordings: Path | None, out: Path | None, db: str | None,
+                url: str | None) -> None:
+    """The best trial's trajectories (``tuner.trajectories``): its parameters from the
+    database or server, replayed here on the recordings its campaign ran. The server keeps
+    metrics, not trajectories; a command-backend robot keeps its own (``--keep-outputs``)."""
+    import json
+
+    from service import report as rep
+
+    if recordings is None:
+        raise fail("--format tum needs --recordings DIR, the recordings the campaign's replay "
+                   "agent ran (for your own program: 'apetune agent --keep-outputs DIR' keeps "
+                   "each execution's odometry.tum and filter.tum)")
+    if out is None:
+        raise fail("--format tum needs --out DIR (a folder for the TUM files)")
+    try:
+        prepare_output(out, directory=True)
+    except ValueError as exc:
+        raise fail(str(exc)) from None
+    try:
+        if url:
+            text = _export_from_url(url, campaign, "json", None)
+        else:
+            with _reading_engine(db) as engine:
+                text = rep.best_params_file(engine, campaign, "json").text
+    except (LookupError, rep.Conflict) as exc:
+        raise fail(str(exc).strip("'\""), 1) from None
+    except (OSError, ValueError) as exc:
+        raise fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__, 1) from None
+    best = json.loads(text)
+    try:
+        from tuner.odometry import load_recordings, replay_system
+        from tuner.trajectories import export_trajectories
+
+        system = replay_system(load_recordings(recordings))
+        if (system.name, system.context) != (best["system"], best["context"]):
+            raise ValueError(
+                f"{recordings} holds {system.name}/{system.context} recordings; campaign "
+                f"{campaign} tuned {best['system']}/{best['context']}")
+        written = export_trajectories(
+            system, best["params"], out,
+            label=f"campaign {campaign} best trial {best['trial_seq']} "
+                  f"({best['objective']} {best['value']:.4g} {best['unit']})")
+    except KeyError as exc:
+        raise fail(f"the best parameters of campaign {campaign} lack {exc}", 1) from None
+    except (OSError, ValueError) as exc:
+        raise fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__, 1) from None
+    print(f"wrote {len(written)} TUM files to {out}: the best trial of campaign {campaign} "
+          f"replayed on {len(system.recordings or [])} recordings", file=sys.stderr)
 
 
 def _export_from_url(url: str, campaign: int, fmt_name: str, node: str | None) -> str:

@@ -10,6 +10,9 @@ from hypothesis import strategies as st
 from perception.mocap import body_velocity_from_poses
 from perception.poses import (
     body_twist,
+    integrate_planar,
+    integrate_twist,
+    normalize_quaternions,
     planar_body_velocity,
     quat_from_matrix,
     quat_from_rotation_vector,
@@ -150,3 +153,58 @@ def test_bad_six_dof_input_is_a_clear_error():
         body_twist(t, p, np.tile([0, 0, 0, 1.0], (3, 1)), rate=0.01)
     with pytest.raises(ValueError, match="method"):
         body_twist(t, p, np.tile([0, 0, 0, 1.0], (3, 1)), method="euler")
+
+
+# -- integration: the inverse of the midpoint differentiation ----------------------------------
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), yaw0=st.floats(-3.0, 3.0))
+def test_integrating_planar_velocities_gives_back_the_poses(seed, yaw0):
+    rng = np.random.default_rng(seed)
+    t = 5.0 + np.cumsum(rng.uniform(0.002, 0.05, 40))
+    pose = np.cumsum(rng.normal(0, 0.02, (40, 3)), axis=0) + [1.0, -2.0, yaw0]
+    _, v = planar_body_velocity(t, pose)
+    np.testing.assert_allclose(integrate_planar(t, v, start=pose[0]), pose, atol=1e-9)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_integrating_twists_gives_back_the_poses(seed):
+    rng = np.random.default_rng(seed)
+    t = np.cumsum(rng.uniform(0.002, 0.05, 30))
+    p = np.cumsum(rng.normal(0, 0.02, (30, 3)), axis=0)
+    q = normalize_quaternions(quat_from_rotation_vector(np.cumsum(rng.normal(0, 0.1, (30, 3)),
+                                                                  axis=0)))
+    _, twist = body_twist(t, p, q)
+    pos, quat = integrate_twist(t, twist, p[0], q[0])
+    np.testing.assert_allclose(pos, p, atol=1e-9)
+    np.testing.assert_allclose(quat * np.sign(quat[:, 3:] * q[:, 3:]), q, atol=1e-9)
+
+
+def test_a_constant_twist_integrates_to_the_exact_helix():
+    twist = np.array([0.4, 0.1, 0.05, 0.1, -0.1, 0.5])
+    p, q = integrate_constant_twist(twist, 0.005, 401, np.array([0, 0, 0, 1.0]), np.zeros(3))
+    t = np.arange(401) * 0.005
+    _, exact = body_twist(t, p, q)  # what a midpoint odometry would report
+    pos, quat = integrate_twist(t, exact)
+    np.testing.assert_allclose(quat * np.sign(quat[:, 3:] * q[:, 3:]), q, atol=1e-9)
+    np.testing.assert_allclose(pos, p, atol=1e-9)
+    # and the twist itself (not its midpoint reading) is within the sinc error: 1 mm in 2 m
+    pos2, _ = integrate_twist(t, np.tile(twist, (400, 1)))
+    assert np.abs(pos2 - p).max() < 1e-3
+
+
+@pytest.mark.parametrize(
+    ("t", "v", "match"),
+    [
+        ([0.0, 1.0], [[0, 0]], "shape"),
+        ([0.0, 1.0, 2.0], [[0, 0, 0]], "shape"),
+        ([0.0, 0.0], [[0, 0, 0]], "increase strictly"),
+        ([0.0, 1.0], [[np.inf, 0, 0]], "finite"),
+        ([], np.zeros((0, 3)), "non-empty"),
+    ],
+)
+def test_bad_integration_input_is_a_clear_error(t, v, match):
+    with pytest.raises(ValueError, match=match):
+        integrate_planar(np.array(t, dtype=float), np.array(v, dtype=float))

@@ -17,6 +17,8 @@ import numpy as np
 
 from perception.poses import (
     body_twist,
+    integrate_planar,
+    integrate_twist,
     normalize_quaternions,
     planar_body_velocity,
     quat_from_yaw,
@@ -114,6 +116,16 @@ class VelocityTrack:
     def planar(self) -> bool:
         """True for ``[vx, vy, wz]`` (N, 3), False for the 6-DoF twist (N, 6)."""
         return self.v.shape[1] == 3
+
+    def to_trajectory(self, start: float) -> Trajectory:
+        """Poses at ``[start, *t]`` s from the origin (facing +x): each velocity is the motion
+        over the interval that ends at its stamp, as an odometry reports it (the inverse of the
+        command backend's reading of TUM poses; :mod:`perception.poses`, midpoint). Planar
+        tracks stay at z = 0."""
+        t = np.concatenate([[float(start)], self.t])
+        if self.planar:
+            return Trajectory.from_planar(t, integrate_planar(t, self.v))
+        return Trajectory(t, *integrate_twist(t, self.v))
 
     def to_planar(self) -> VelocityTrack:
         """The planar components ``[vx, vy, wz]`` of a 6-DoF track (itself if already planar)."""
