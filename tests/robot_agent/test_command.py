@@ -798,3 +798,42 @@ def test_agent_command_line_builds_the_command_backend(tmp_path: Path) -> None:
     assert done.stderr.strip().splitlines()[-1].startswith("error: ")
     assert "Traceback" not in done.stderr
     assert (tmp_path / "keep").is_dir()
+
+
+@pytest.mark.parametrize("state", ["planar", "twist6"])
+def test_a_kept_folder_holds_the_filter_estimate_for_evo(state: str, motion: Path,
+                                                         tmp_path: Path) -> None:
+    from evo.core import metrics, sync
+    from evo.tools import file_interface
+
+    spec = planar_spec() if state == "planar" else twist6_spec()
+    truth = (f"{PY} {motion} --state {state} --format tum --name ground_truth --rate 200 "
+             "--out {out}")
+    rmse = {}
+    for noise in ("0.0005", "0.005"):
+        keep = tmp_path / f"keep-{noise}"
+        backend = CommandBackend(
+            spec, f"{PY} {motion} --state {state} --format tum --noise {noise} --seed {{seed}} "
+            "--out {out}", ground_truth=truth, keep_outputs=keep)
+        got = run(backend)
+        (work,) = keep.iterdir()
+        assert sorted(p.name for p in work.iterdir()) == [
+            "filter.tum", "out", "output.log", "params.json", "params.yaml", "truth",
+            "truth-output.log"]
+        est = file_interface.read_tum_trajectory_file(str(work / "filter.tum"))
+        ref = file_interface.read_tum_trajectory_file(str(work / "truth" / "ground_truth.tum"))
+        # on the odometry's clock (Unix time), at the filter's rate, over the execution
+        assert est.timestamps[0] == pytest.approx(START + 1 / 50)
+        rate = spec.filter.rate_hz
+        assert np.allclose(np.diff(est.timestamps), 1 / rate, atol=1e-5)
+        assert est.num_poses == 1 + round((got["n_obs"] - 1) * rate / 50)
+        ref, est = sync.associate_trajectories(ref, est)
+        est.align(ref)
+        ape = metrics.APE(metrics.PoseRelation.translation_part)
+        ape.process_data((ref, est))
+        rmse[noise] = float(ape.get_statistic(metrics.StatisticsType.rmse))
+        assert ref.num_poses > 250
+    # the estimate follows the program's odometry: ~1 m of driving within a centimetre, and
+    # ten times the pose noise shows in it
+    assert rmse["0.0005"] < 0.01, rmse
+    assert rmse["0.005"] > 2 * rmse["0.0005"], rmse

@@ -51,6 +51,17 @@ def test_export_errors_are_one_line(tmp_path: Path) -> None:
         (["--campaign", str(cid), "--db", f"sqlite:///{tmp_path / 'none.db'}"], 1,
          "no database at"),
         (["--campaign", str(cid), "--db", url, "--url", "http://x"], 2, "not both"),
+        (["--campaign", str(cid), "--db", url, "--format", "tum", "--out", str(tmp_path)], 2,
+         "--format tum needs --recordings DIR"),
+        (["--campaign", str(cid), "--db", url, "--format", "tum", "--recordings",
+          str(tmp_path)], 2, "--format tum needs --out DIR"),
+        (["--campaign", str(cid), "--db", url, "--recordings", str(tmp_path)], 2,
+         "--recordings goes with --format tum"),
+        # the campaign is read before the recordings: a sim campaign has none to replay
+        (["--campaign", "99", "--db", url, "--format", "tum", "--recordings", str(tmp_path),
+          "--out", str(tmp_path / "t")], 1, "campaign 99 not found"),
+        (["--campaign", str(cid), "--db", url, "--format", "tum", "--recordings",
+          str(tmp_path), "--out", str(tmp_path / "t")], 1, "no recordings (*.npz)"),
     ]
     for args, status, message in cases:
         result = run.invoke(app, ["export", *args])

@@ -67,6 +67,7 @@ def test_acquisition_option_reaches_gp_bo(tmp_path: Path) -> None:
         (["--executions", "0"], "--executions must be at least 1"),
         (["--acquisition", "XX"], "unknown acq_func 'XX'"),
         (["--json", "."], "is a directory"),
+        (["--export-trajectories", "traj"], "needs an odometry system (vo, lo), not sim"),
         (["--executions-policy", "racing"], "--executions-policy must be fixed or adaptive"),
         (["--executions-policy", "adaptive", "--min-executions", "1"], "2 <= min <= max"),
         (["--executions-policy", "adaptive", "--min-executions", "6", "--max-executions", "3"],

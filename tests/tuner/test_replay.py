@@ -77,3 +77,39 @@ def test_careless_input_is_one_line(tmp_path: Path, logs: Path) -> None:
                                       "--out", str(tmp_path / "s")])
     assert result.exit_code == 2
     assert "holds lo recordings, not vo" in result.output and "Traceback" not in result.output
+
+
+def test_tune_and_study_export_the_best_trials_trajectories(tmp_path: Path, logs: Path) -> None:
+    run = CliRunner()
+    tuned = run.invoke(app, [
+        "tune", "--system", "lo", "--recordings", str(logs), "--strategy", "random",
+        "--budget", "2", "--executions", "2", "--json", str(tmp_path / "t.json"),
+        "--export-trajectories", str(tmp_path / "tuned")])
+    assert tuned.exit_code == 0, tuned.output
+    best = json.loads((tmp_path / "t.json").read_text())["best"]["params"]
+    # every recording of the folder, replayed with the best trial's parameters
+    names = sorted(p.name for p in (tmp_path / "tuned").iterdir())
+    assert names == [f"execution-00{i}.{k}.tum" for i in range(3)
+                     for k in ("filter", "odometry", "truth")]
+    header = (tmp_path / "tuned" / "execution-000.filter.tum").read_text().splitlines()[0]
+    assert "best trial of a ape campaign" in header and str(best) in header
+    studied = run.invoke(app, [
+        "study", "--system", "lo", "--recordings", str(logs), "--trials", "2",
+        "--local-trials", "0", "--executions", "2", "--resamples", "2",
+        "--out", str(tmp_path / "s"), "--export-trajectories", str(tmp_path / "studied")])
+    assert studied.exit_code == 0, studied.output
+    assert len(list((tmp_path / "studied").glob("*.tum"))) == 9
+
+
+def test_an_unwritable_trajectory_folder_fails_before_the_work(tmp_path: Path,
+                                                               logs: Path) -> None:
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    for command in (["tune", "--budget", "50"], ["study", "--trials", "50", "--out",
+                                                 str(tmp_path / "s")]):
+        result = CliRunner().invoke(app, [
+            *command, "--system", "lo", "--recordings", str(logs),
+            "--export-trajectories", str(blocker / "traj")])
+        lines = [ln for ln in result.output.splitlines() if ln.strip()]
+        assert result.exit_code == 2, result.output
+        assert lines == [lines[0]] and "cannot create" in lines[0] and "Traceback" not in lines[0]
