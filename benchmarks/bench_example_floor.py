@@ -100,14 +100,16 @@ class Runner:
     memo: dict[tuple, dict[str, float]] = field(default_factory=dict)
     requested: int = 0
     seconds: float = 0.0
+    cpu_seconds: float = 0.0
 
     def execute(self, bag: Bag, params: dict[str, int | float], truth: bool) -> dict[str, float]:
         self.requested += 1
         key = (bag.name, truth, tuple(sorted(params.items())))
         if key not in self.memo:
-            began = time.perf_counter()
+            began, cpu = time.perf_counter(), time.process_time()
             self.memo[key] = self._execute(bag, params, truth)
             self.seconds += time.perf_counter() - began
+            self.cpu_seconds += time.process_time() - cpu
         return self.memo[key]
 
     def _execute(self, bag: Bag, params: dict[str, int | float], truth: bool) -> dict[str, float]:
@@ -164,16 +166,19 @@ def time_only(args: argparse.Namespace, work: Path) -> dict:
     rng = np.random.default_rng(0)
     sets = [dict(SPEC.current)] + [SPEC.space.to_physical(t) for t in
                                    rng.uniform(-1, 1, (args.samples, SPEC.space.dim))]
-    times = []
+    times, cpu = [], []
     for params in sets:
-        began = time.perf_counter()
+        began, c0 = time.perf_counter(), time.process_time()
         runner.execute(bag, params, truth=True)
         times.append(time.perf_counter() - began)
+        cpu.append(time.process_time() - c0)
     return {"frames": len(bag.frames), "size": args.size,
             "seconds_per_execution": {"current": round(times[0], 2),
                                       "random_median": round(statistics.median(times[1:]), 2),
                                       "random_mean": round(float(np.mean(times[1:])), 2),
-                                      "random_max": round(max(times[1:]), 2)}}
+                                      "random_max": round(max(times[1:]), 2)},
+            "cpu_seconds_per_execution": {"current": round(cpu[0], 2),
+                                          "random_median": round(statistics.median(cpu[1:]), 2)}}
 
 
 def main() -> None:
@@ -213,7 +218,11 @@ def campaigns(args: argparse.Namespace, work: Path) -> dict:
         row: dict[str, object] = {"seed": seed}
         for objective in ("ape", "sse"):
             system = FloorVO(tune, runner, truth=objective == "sse")
-            campaign = run_campaign(system, objective, "gp-bo", args.budget, 3, seed)
+            campaign = run_campaign(
+                system, objective, "gp-bo", args.budget, 3, seed,
+                progress=lambda done, total, best, o=objective, s=seed: print(
+                    f"seed {s} {o}: trial {done}/{total}, best {best}, {runner.executed} "
+                    f"runs, {time.strftime('%H:%M:%S')}", file=sys.stderr, flush=True))
             best = campaign.best()
             if best is None:
                 raise SystemExit(f"seed {seed}: every {objective} trial was dropped")
@@ -241,7 +250,9 @@ def campaigns(args: argparse.Namespace, work: Path) -> dict:
         "seeds": seeds,
         "executions": {"requested": runner.requested, "run": runner.executed,
                        "seconds_running": round(runner.seconds, 1),
-                       "seconds_per_run": round(runner.seconds / max(1, runner.executed), 3)},
+                       "seconds_per_run": round(runner.seconds / max(1, runner.executed), 3),
+                       "cpu_seconds_per_run": round(runner.cpu_seconds
+                                                    / max(1, runner.executed), 3)},
     }
 
 

@@ -125,6 +125,11 @@ def report(
     margin: Annotated[
         float, typer.Option(help="verdict margin: 'as good' allows this much higher mean SSE")
     ] = 0.10,
+    systems: Annotated[
+        list[Path] | None,
+        typer.Option("--systems", metavar="FILE",
+                     help="with --db: the TOML system declarations the server was given"),
+    ] = None,
 ) -> None:
     """Write a campaign's report, or a comparison, as one self-contained HTML file.
 
@@ -135,6 +140,7 @@ def report(
 
     if db and url:
         raise fail("give --db or --url, not both")
+    load_systems(systems)
     if not 0 < margin < 10:
         raise fail("--margin must be in (0, 10), e.g. 0.1 for 10%")
     try:
@@ -147,7 +153,7 @@ def report(
     except LookupError as exc:
         raise fail(str(exc).strip("'\""), 1) from None
     except (OSError, ValueError) as exc:
-        raise fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__, 1) from None
+        raise fail(_reading_error(exc), 1) from None
     html = rep.render("compare.html" if compare else "campaign.html", data, standalone=True)
     try:
         out.write_text(html)
@@ -157,6 +163,15 @@ def report(
     print(f"wrote {out} ({len(html) / 1e6:.1f} MB, self-contained) for {what}")
     if compare:
         print(f"verdict: {data['verdict']['headline']}")
+
+
+def _reading_error(exc: Exception) -> str:
+    """One line for a failed read; a campaign of a system declared in a file names the fix."""
+    text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    if text.startswith("unknown system"):
+        text += " (a system declared in a TOML file: give --systems FILE, or ask the server " \
+                "with --url)"
+    return text
 
 
 @contextmanager
@@ -241,6 +256,11 @@ def export(
     db: Annotated[str | None, typer.Option(help="read this database [default: "
                                            "APETUNE_DATABASE_URL or ./data/…]")] = None,
     url: Annotated[str | None, typer.Option(help="or ask this running server")] = None,
+    systems: Annotated[
+        list[Path] | None,
+        typer.Option("--systems", metavar="FILE",
+                     help="with --db: the TOML system declarations the server was given"),
+    ] = None,
 ) -> None:
     """Export a campaign's best parameters in physical units, as the robot wants them, or
     (--format tum) the best trial's trajectories for evo."""
@@ -248,6 +268,7 @@ def export(
 
     if db and url:
         raise fail("give --db or --url, not both")
+    load_systems(systems)
     if format not in ("json", "yaml", "ros2", "tum"):
         raise fail(f"--format must be json, yaml, ros2 or tum, not {format!r}")
     if format == "tum":
@@ -269,7 +290,7 @@ def export(
     except (LookupError, rep.Conflict) as exc:
         raise fail(str(exc).strip("'\""), 1) from None
     except (OSError, ValueError) as exc:
-        raise fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__, 1) from None
+        raise fail(_reading_error(exc), 1) from None
     if out is None:
         sys.stdout.write(text if text.endswith("\n") else text + "\n")
         return
@@ -308,7 +329,7 @@ def _export_tum(campaign: int, recordings: Path | None, out: Path | None, db: st
     except (LookupError, rep.Conflict) as exc:
         raise fail(str(exc).strip("'\""), 1) from None
     except (OSError, ValueError) as exc:
-        raise fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__, 1) from None
+        raise fail(_reading_error(exc), 1) from None
     best = json.loads(text)
     try:
         from tuner.odometry import load_recordings, replay_system
@@ -326,7 +347,7 @@ def _export_tum(campaign: int, recordings: Path | None, out: Path | None, db: st
     except KeyError as exc:
         raise fail(f"the best parameters of campaign {campaign} lack {exc}", 1) from None
     except (OSError, ValueError) as exc:
-        raise fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__, 1) from None
+        raise fail(_reading_error(exc), 1) from None
     print(f"wrote {len(written)} TUM files to {out}: the best trial of campaign {campaign} "
           f"replayed on {len(system.recordings or [])} recordings", file=sys.stderr)
 
