@@ -4,6 +4,7 @@ and do both beat the system file's current values?
 
     python benchmarks/bench_example_floor.py [--size 400] [--short] [--budget 30] [--seeds 3]
     python benchmarks/bench_example_floor.py --time-only [--size 400]   # s per execution
+    # the two halves of each seed in two processes (--objectives ape / sse), same arguments
 
 Bags: ``examples/floor_vo/make_bag.py`` records 3 tuning bags (seed 0, as the README's step 1)
 and ``--validation-bags`` held-out bags (seed 100: other drives of the same floor, so the SSE
@@ -190,6 +191,9 @@ def main() -> None:
     ap.add_argument("--budget", type=int, default=30)
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--validation-bags", type=int, default=6)
+    ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--objectives", default="ape,sse",
+                    help="ape,sse; one of them runs half of each seed (e.g. in two processes)")
     ap.add_argument("--time-only", action="store_true", help="only seconds per execution")
     ap.add_argument("--samples", type=int, default=6, help="--time-only: random θ timed")
     args = ap.parse_args()
@@ -214,9 +218,10 @@ def campaigns(args: argparse.Namespace, work: Path) -> dict:
     runner = Runner()
     current = validation_sse(runner, held, dict(SPEC.current))
     seeds = []
-    for seed in range(args.seeds):
+    objectives = [o for o in ("ape", "sse") if o in args.objectives.split(",")]
+    for seed in range(args.first_seed, args.first_seed + args.seeds):
         row: dict[str, object] = {"seed": seed}
-        for objective in ("ape", "sse"):
+        for objective in objectives:
             system = FloorVO(tune, runner, truth=objective == "sse")
             campaign = run_campaign(
                 system, objective, "gp-bo", args.budget, 3, seed,
@@ -231,28 +236,38 @@ def campaigns(args: argparse.Namespace, work: Path) -> dict:
                 "validation_sse": validation_sse(runner, held, params),
                 "params": params,
                 "dropped": sum(r.dropped for r in campaign.records),
+                "trial_value": best.raw(campaign.objective),
             }
+            print(json.dumps({"seed": seed, "objective": objective, **row[objective],  # type: ignore[dict-item]
+                              "current_validation_sse": current}), file=sys.stderr, flush=True)
+        if len(objectives) < 2:
+            seeds.append(row)
+            continue
         row["ratio"] = row["ape"]["validation_sse"] / row["sse"]["validation_sse"]  # type: ignore[index]
         seeds.append(row)
         print(json.dumps(row), file=sys.stderr, flush=True)
-    ape = statistics.median(r["ape"]["validation_sse"] for r in seeds)  # type: ignore[index]
-    sse = statistics.median(r["sse"]["validation_sse"] for r in seeds)  # type: ignore[index]
-    return {
+    summary = {
         "bags": {"tune": len(tune), "validate": len(held), "frames": len(tune[0].frames),
                  "size": args.size, "short": args.short},
-        "budget": args.budget, "executions_per_trial": 3,
-        "current_validation_sse": current,
-        "median_validation_sse": {"ape": ape, "sse": sse},
-        "ratio_of_medians": ape / sse,
-        "median_of_ratios": statistics.median(r["ratio"] for r in seeds),  # type: ignore[misc]
-        "floor_1_25_met": ape <= FLOOR_RATIO * sse,
-        "both_beat_current": ape < current and sse < current,
+        "budget": args.budget, "executions_per_trial": 3, "current_validation_sse": current,
         "seeds": seeds,
         "executions": {"requested": runner.requested, "run": runner.executed,
                        "seconds_running": round(runner.seconds, 1),
                        "seconds_per_run": round(runner.seconds / max(1, runner.executed), 3),
                        "cpu_seconds_per_run": round(runner.cpu_seconds
                                                     / max(1, runner.executed), 3)},
+    }
+    if len(objectives) < 2:
+        return summary
+    ape = statistics.median(r["ape"]["validation_sse"] for r in seeds)  # type: ignore[index]
+    sse = statistics.median(r["sse"]["validation_sse"] for r in seeds)  # type: ignore[index]
+    return {
+        **summary,
+        "median_validation_sse": {"ape": ape, "sse": sse},
+        "ratio_of_medians": ape / sse,
+        "median_of_ratios": statistics.median(r["ratio"] for r in seeds),  # type: ignore[misc]
+        "floor_1_25_met": ape <= FLOOR_RATIO * sse,
+        "both_beat_current": ape < current and sse < current,
     }
 
 

@@ -16,7 +16,8 @@ parameters (Table III), each through its agent backend (pipeline, AKF, metrics):
 * the pipeline alone (``VOBackend.observe``) on the replayed and on a simulated recording, to
   show where the difference is (the renderer).
 
-Prints JSON: frames/s (medians), the ratio replay / simulated, and the machine's load.
+Prints JSON: frames/s (medians) by the wall clock and per CPU second of this process, the
+ratios replay / simulated, and the machine's load.
 """
 
 from __future__ import annotations
@@ -87,12 +88,17 @@ def main() -> None:
     warm = args.repeats  # a seed of its own: the timed simulated executions render afresh
     metrics = {name: fn(warm) for name, fn in runs.items() if "pipeline" not in name}
     samples: dict[str, list[float]] = {name: [] for name in runs}
+    cpu: dict[str, list[float]] = {name: [] for name in runs}
     for k in range(args.repeats):
         for name, fn in runs.items():
-            began = time.perf_counter()
+            began, c0 = time.perf_counter(), time.process_time()
             fn(k)
             samples[name].append(time.perf_counter() - began)
+            cpu[name].append(time.process_time() - c0)
     rates = {name: round(frames / statistics.median(s), 1) for name, s in samples.items()}
+    # CPU seconds of this process (OpenCV's threads included): on a machine shared by many
+    # processes the wall clock mostly measures the others
+    cpu_rates = {name: round(frames / statistics.median(s), 1) for name, s in cpu.items()}
     print(json.dumps({
         "frames": frames,
         "bag_mb": round(bag_mb, 1),
@@ -100,6 +106,8 @@ def main() -> None:
         "ratio_replay_to_simulated": round(rates["replay"] / rates["simulated"], 2),
         "ratio_pipeline_replay_to_simulated": round(
             rates["replay_pipeline"] / rates["simulated_pipeline"], 2),
+        "frames_per_cpu_s": cpu_rates,
+        "cpu_ratio_replay_to_simulated": round(cpu_rates["replay"] / cpu_rates["simulated"], 2),
         "n_obs": {name: m["n_obs"] for name, m in metrics.items()},
         "repeats": args.repeats,
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, load "
