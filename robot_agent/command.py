@@ -33,6 +33,10 @@ A robot the product does not simulate is tuned by a command line (``apetune agen
 5. puts the velocities on the filter clock (``spec.filter.rate_hz``, starting at the first
    odometry time), runs the AKF with ``spec.filter.akf_config()`` and scores the whole
    execution with :func:`perception.metrics.compute_metrics`. SSE is NaN without ground truth.
+   With ``keep_outputs`` the work folder also keeps ``filter.tum``: the filter's estimate (its
+   posterior velocity integrated into poses from the origin, :mod:`tuner.trajectories`) on the
+   odometry's clock, to compare with ``evo_ape``/``evo_traj`` against the program's own
+   ``out/odometry.tum`` or the ground truth.
 
 Ground truth, when given, is either a file (:class:`~pathlib.Path`; placeholders allowed in the
 path, e.g. ``mocap/{context}-{seed}.tum``) or a second command (a ``str``, same placeholders;
@@ -76,10 +80,17 @@ from perception.odometry import observations_on_clock
 from perception.poses import body_twist, planar_body_velocity
 from robot_agent.backends import ExecutionFailed, RobotBackend
 from robot_agent.contract.messages import MAX_REASON_CHARS, TAIL_BYTES, Capabilities
+from tuner.formats import (
+    Trajectory,
+    VelocityTrack,
+    read_euroc,
+    read_tum,
+    read_velocity_csv,
+    write_tum,
+)
+from tuner.formats.bags import ODOMETRY, POSE_STAMPED, read_odometry, read_poses, topics
 
 __all__ = ["MAX_REASON_CHARS", "TAIL_BYTES", "CommandBackend", "ExecutionFailed"]
-from tuner.formats import Trajectory, VelocityTrack, read_euroc, read_tum, read_velocity_csv
-from tuner.formats.bags import ODOMETRY, POSE_STAMPED, read_odometry, read_poses, topics
 
 if TYPE_CHECKING:
     from tuner.registry import SystemSpec
@@ -89,6 +100,8 @@ RESERVED_PLACEHOLDERS: tuple[str, ...] = ("params_json", "params_yaml", "out", "
 #: What the program may write to ``{out}`` (the discovery rule, see the module doc).
 ODOMETRY_NAMES: tuple[str, ...] = ("odometry.tum", "odometry.csv", "odometry")
 TRUTH_NAMES: tuple[str, ...] = ("ground_truth.tum", "ground_truth.csv", "ground_truth")
+#: With ``keep_outputs``: the filter's estimate (TUM poses), next to ``out/`` in the work folder.
+FILTER_NAME = "filter.tum"
 #: Longest execution (s) accepted: a guard against nanosecond stamps read as seconds.
 MAX_DURATION_S = 3600.0
 #: Largest text output read (an hour of 200 Hz TUM poses is ~70 MiB).
@@ -255,8 +268,10 @@ class CommandBackend(RobotBackend):
                 "(no observation)", _tail(log), code="no_observation",
             )
         truth = self._truth(work, fields) if self.has_ground_truth else None
+        # A kept folder also holds the filter's estimate, for evo next to the program's own
+        keep = work / FILTER_NAME if self.keep_outputs is not None else None
         try:
-            return self._score(vel, truth, akf)
+            return self._score(vel, truth, akf, keep)
         except ExecutionFailed as exc:
             raise ExecutionFailed(exc.reason, _tail(log), code=exc.code) from None
 
@@ -282,8 +297,13 @@ class CommandBackend(RobotBackend):
             reason = f"ground truth: {exc.reason}"
             raise ExecutionFailed(reason, tail, code="ground_truth") from None
 
-    def _score(self, vel: VelocityTrack, truth: VelocityTrack | None,
-               akf: AKFConfig) -> dict[str, float]:
+    def _score(
+        self, vel: VelocityTrack, truth: VelocityTrack | None, akf: AKFConfig,
+        keep: Path | None = None,
+    ) -> dict[str, float]:
+        """Metrics of the odometry ``vel`` (and SSE against ``truth``) filtered with ``akf``;
+        with ``keep`` also the filter's estimate as TUM poses there (times on the odometry's
+        clock)."""
         t0 = float(vel.t[0])
         dt = akf.dt
         span = float(_relative(vel.t[-1:], t0)[0])
@@ -297,6 +317,11 @@ class CommandBackend(RobotBackend):
         # rounding, enough to push an observation onto the next filter step.
         obs, mask = observations_on_clock(_relative(vel.t, t0), vel.v, clock)
         trace = run_akf(obs[None], mask[None], akf, innovations=True)
+        if keep is not None:
+            from tuner.trajectories import filter_trajectory  # only for kept folders
+
+            write_tum(keep, filter_trajectory(clock, trace.x[0], t0),
+                      comment="the AKF's estimate of the odometry next to it (apetune)")
         if truth is None:
             return compute_metrics(clock, trace, diagnostics=True).row(0)
         tt = _relative(truth.t, t0)
