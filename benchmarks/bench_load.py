@@ -257,12 +257,26 @@ def load(fleet: Fleet, args: argparse.Namespace) -> dict[str, Any]:
         )
         for group, out in zip(groups, outs, strict=True)
     ]
+    spy = None
+    if args.py_spy is not None:
+        # A sampling profile of the server during the load phase only (collapsed stacks, one
+        # line per stack: "frame;frame;... count"), for finding where a request's time goes.
+        args.profile_out.mkdir(parents=True, exist_ok=True)
+        spy = subprocess.Popen(
+            [args.py_spy, "record", "--pid", str(fleet.server.pid), "--rate", "250",
+             "--format", "raw", "--gil", "--output",
+             str(args.profile_out / f"{fleet.db_url.split(':')[0].split('+')[0]}-server.txt")],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        )
     try:
         wait_for(lambda: all(fleet.status(c)["status"] == "completed" for c in cids),
                  args.timeout, "the campaigns")
         wall = time.monotonic() - t0
         cpu1, hwm = proc_stats(fleet.server.pid)
     finally:
+        if spy is not None:
+            spy.send_signal(signal.SIGINT)  # py-spy writes its profile on SIGINT
+            spy.wait(60)
         stop_file.touch()
         for p in pools:
             try:
@@ -310,7 +324,8 @@ def store_path(db_url: str, trials: int) -> dict[str, Any]:
             budget=trials, executions_per_trial=EXECUTIONS, parallel_trials=trials, seed=0,
         ))
         theta = [0.1] * 6
-        store.add_trials(c.id, [(theta, {"x": 0.0})] * trials)
+        # Distinct θ: add_trials skips a θ already queued (the same θ twice only doubles cost).
+        store.add_trials(c.id, [([0.1] * 5 + [k / trials], {"x": 0.0}) for k in range(trials)])
         lease_s, report_s, lease_n, report_n = [], [], [], []
         while True:
             statements[0] = 0
@@ -374,6 +389,10 @@ def main() -> None:
     parser.add_argument("--store-trials", type=int, default=300,
                         help="trials of the store-alone run")
     parser.add_argument("--timeout", type=float, default=600, help="s for the load phase")
+    parser.add_argument("--py-spy", default=None, metavar="PATH",
+                        help="py-spy binary: profile the server during the load phase")
+    parser.add_argument("--profile-out", type=Path, default=Path("out/bench_load"),
+                        help="folder for the --py-spy profiles")
     args = parser.parse_args()
     kinds = ["sqlite", "postgres"] if args.db == "both" else [args.db]
     baseline = zenoh_baseline()

@@ -36,12 +36,16 @@ import zenoh
 
 from robot_agent.contract import messages as wire
 from robot_agent.contract.zenoh_config import zenoh_config, zenoh_error
+from service.group_commit import GroupCommit, GroupStats
 
 if TYPE_CHECKING:
     from service.engine import Engine
     from service.settings import Settings
 
 log = logging.getLogger("apetune.dispatch")
+
+GROUP_BATCHES_POSTGRESQL = 4
+"""Group commits in flight at once on PostgreSQL (row locks let them overlap; SQLite: one)."""
 
 def server_config(settings: Settings) -> zenoh.Config:
     """The server's Zenoh config from settings (``zenoh_mode``, ``zenoh_listen``, ...)."""
@@ -72,10 +76,11 @@ class DispatchStats:
 class Dispatcher:
     """Serve an Engine to Zenoh agents. ``start()`` opens the session, ``close()`` ends it.
 
-    ``workers`` bounds concurrent engine calls (default ``settings.dispatch_workers``, else 4
-    on SQLite, where the store serialises writers anyway so more workers only queue, and 16 on
-    PostgreSQL, whose commits wait for a WAL flush that concurrent commits share: more
-    transactions in flight, more commits per fsync, each still acknowledged after its own).
+    ``workers`` bounds concurrent engine calls (default ``settings.dispatch_workers``, else
+    16). Pulls and reports go through one :class:`~service.group_commit.GroupCommit`: while
+    one transaction commits, the requests that arrive wait and are committed together in the
+    next (at most ``settings.dispatch_group_commit``), and each is answered after that commit;
+    one batch at a time on SQLite, ``GROUP_BATCHES_POSTGRESQL`` on PostgreSQL.
     Beyond ``max_pending`` queries waiting or in progress, new ones
     are answered ``unavailable`` (retryable) at once. ``retry_after`` is the hint sent with an
     empty JobReply (default ``settings.agent_backoff_min_seconds``).
@@ -104,8 +109,11 @@ class Dispatcher:
         self.keys = wire.KeyExprs(settings.zenoh_key_prefix)
         self._config = config
         if workers is None:
-            workers = settings.dispatch_workers or (4 if settings.is_sqlite else 16)
+            workers = settings.dispatch_workers or 16
         self._workers = max(1, int(workers))
+        # SQLite has one writer at a time: a second batch would only wait for the first.
+        self._group = GroupCommit(engine.batch, max_batch=settings.dispatch_group_commit,
+                                  batches=1 if settings.is_sqlite else GROUP_BATCHES_POSTGRESQL)
         self._max_pending = max(1, int(max_pending))
         self._pending = 0
         self._retry_after = float(
@@ -127,6 +135,11 @@ class Dispatcher:
         if self._session is None:
             raise RuntimeError("dispatcher is not started")
         return self._session
+
+    @property
+    def group_stats(self) -> GroupStats:
+        """Batches and calls of the group commit so far (``service.group_commit``)."""
+        return self._group.stats
 
     def start(self) -> None:
         """Open the session and declare the queryables and the liveliness subscriber.
@@ -285,7 +298,7 @@ class Dispatcher:
             return self._fail(exc.code, exc.message)
         self._known[request.agent] = request.capabilities
         try:
-            job = self._engine.pull_job(request)
+            job = self._group.run(lambda: self._engine.pull_job(request))
         except ValueError as exc:
             return self._fail("invalid", str(exc))
         except self._db_errors as exc:
@@ -308,7 +321,7 @@ class Dispatcher:
         except wire.ProtocolError as exc:
             return self._fail(exc.code, exc.message)
         try:
-            ack = self._engine.report_execution(result)
+            ack = self._group.run(lambda: self._engine.report_execution(result))
         except self._types.UnknownJob as exc:
             return self._fail("unknown_job", str(exc) or f"unknown job {result.job_id}")
         except ValueError as exc:  # InvalidReport: another trial's or agent's job, bad index

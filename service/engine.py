@@ -83,8 +83,9 @@ import logging
 import math
 import threading
 import unicodedata
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from datetime import datetime
 from typing import Annotated, Any, Literal
@@ -690,6 +691,21 @@ class Engine:
         if released:
             log.info("agent %s lost; %d job(s) re-queued", name, released)
         return released
+
+    @contextmanager
+    def batch(self) -> Iterator[None]:
+        """Group commit of the pulls and reports this thread makes inside the block
+        (``Store.batch``; ``service.group_commit``): their results may be sent only after it
+        has exited normally."""
+        try:
+            with self.store.batch():
+                yield
+        except BaseException:
+            # Agents' records written in the batch were rolled back with it: the next pull of
+            # each writes its record again instead of trusting the cache.
+            with self._seen_lock:
+                self._seen.clear()
+            raise
 
     def pull_job(self, request: JobRequest) -> wire.Job | None:
         """Lease the next job the requesting agent can run, or None.

@@ -87,8 +87,13 @@ class Settings(BaseSettings):
     )
     dispatch_workers: int | None = Field(
         default=None, ge=1, le=256,
-        description="threads serving Zenoh pulls and reports; default 4 on SQLite (one writer "
-        "at a time anyway) and 16 on PostgreSQL (concurrent commits share one WAL flush)",
+        description="threads serving Zenoh pulls and reports (default 16): the requests that "
+        "wait while one transaction commits are committed together in the next one",
+    )
+    dispatch_group_commit: int = Field(
+        default=32, ge=1, le=256,
+        description="pulls and reports committed in one transaction at most (1: each in its "
+        "own); an agent is answered only after the commit of its request",
     )
     engine_proposal_workers: int = Field(
         default=4, ge=1, le=64,

@@ -55,6 +55,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Iterable, Mapping, Sequence
+from contextlib import AbstractContextManager, nullcontext
 from datetime import datetime
 from typing import Any, Literal
 
@@ -293,6 +294,17 @@ class Store(ABC):
     @abstractmethod
     def release_agent(self, name: str, *, now: datetime | None = None) -> int:
         """End the agent's active leases as ``expire_leases`` would (the agent is gone)."""
+
+    # group commit --------------------------------------------------------------------------
+
+    def batch(self) -> AbstractContextManager[None]:
+        """Group commit: the writes this thread makes inside the block commit together when it
+        exits normally, each as if it had been its own transaction (a write that raises
+        leaves the others intact), and none of them if it raises. Nothing they did may be
+        acknowledged before the block has exited. This default commits each write on its
+        own; implementations may raise a subclass of Exception at exit when the batch had
+        to be rolled back, and the caller then runs the writes again one by one."""
+        return nullcontext()
 
     # housekeeping --------------------------------------------------------------------------
 

@@ -8,6 +8,7 @@ import math
 import time
 import uuid
 from collections.abc import Callable, Iterable, Mapping, Sequence
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, replace
 from datetime import datetime, timedelta
 from typing import Any, Literal, TypeVar
@@ -300,6 +301,10 @@ class SqlStore(Store):
     # -- plumbing ---------------------------------------------------------------------------
 
     def _retry(self, fn: Callable[[], T]) -> T:
+        if self.db.in_batch:
+            # A savepoint of a group commit: its error aborts the batch (Database.batch),
+            # whose caller runs every write again on its own, with these retries.
+            return fn()
         for attempt in range(self.MAX_RETRIES):
             try:
                 return fn()
@@ -1028,6 +1033,11 @@ class SqlStore(Store):
                 .where(LeaseModel.active.is_(True), LeaseModel.agent == name)
             ))
         return sum(self._end_lease(jid, tid, "released", now, False) for jid, tid in held)
+
+    # -- group commit -----------------------------------------------------------------------
+
+    def batch(self) -> AbstractContextManager[None]:
+        return self.db.batch()
 
     # -- housekeeping -----------------------------------------------------------------------
 

@@ -87,6 +87,10 @@ WRITE_OPTION = "apetune_write"
 """Execution option marking a connection used for a write transaction (SQLite: BEGIN IMMEDIATE)."""
 
 
+class BatchAborted(Exception):
+    """A ``Database.batch()`` was rolled back because one of its statements failed."""
+
+
 def utcnow() -> datetime:
     """The current time, timezone-aware UTC (the only kind of datetime the service stores)."""
     return datetime.now(UTC)
@@ -296,6 +300,12 @@ class Database:
         else:
             self._lock = nullcontext()
         self._write_engine = self.engine.execution_options(**{WRITE_OPTION: True})
+        self._batch = threading.local()  # .session, .failed: this thread's batch()
+
+        @event.listens_for(self.engine, "handle_error")
+        def _failed_in_batch(_context: Any) -> None:
+            if getattr(self._batch, "session", None) is not None:
+                self._batch.failed = True
 
     @property
     def lock(self) -> AbstractContextManager[Any]:
@@ -312,12 +322,61 @@ class Database:
 
     @contextmanager
     def write(self) -> Iterator[Session]:
+        """A write transaction; inside this thread's ``batch()``, a savepoint of the batch's
+        transaction instead (committed with the batch: the caller acknowledges nothing before
+        ``batch()`` has returned)."""
+        outer: Session | None = getattr(self._batch, "session", None)
+        if outer is not None:
+            # A savepoint, so that a write that fails (or raises after writing) leaves the
+            # batch's other writes intact, as its own transaction would have.
+            with outer.begin_nested():
+                yield outer
+            # Core UPDATEs bypass the ORM's identity map: the next write of the batch must
+            # read rows as they are now, as a fresh transaction would.
+            outer.expire_all()
+            return
         with (
             self._lock,
             Session(self._write_engine, expire_on_commit=False) as session,
             session.begin(),
         ):
             yield session
+
+    @property
+    def in_batch(self) -> bool:
+        """Whether this thread is inside ``batch()`` (its writes commit together)."""
+        return getattr(self._batch, "session", None) is not None
+
+    @contextmanager
+    def batch(self) -> Iterator[None]:
+        """Group commit: every ``write()`` of this thread inside the block is a savepoint of one
+        transaction, committed (one COMMIT, on PostgreSQL one WAL flush) when the block exits
+        normally and rolled back as a whole on an exception. Nested batches are refused.
+
+        A database error inside the block (even one a write caught, such as a unique-constraint
+        violation) aborts the batch with :class:`BatchAborted` at its end, rolled back: on
+        PostgreSQL the transaction may be unusable after it, and the caller must not
+        acknowledge what it did not see committed (it runs the writes again one by one).
+        """
+        if self.in_batch:
+            raise RuntimeError("batch() does not nest")
+        if self.is_memory:
+            # One connection, which reads share: a read's rollback would end the batch. Each
+            # write commits on its own, as without a batch.
+            yield
+            return
+        with (
+            self._lock,
+            Session(self._write_engine, expire_on_commit=False) as session,
+            session.begin(),
+        ):
+            self._batch.session, self._batch.failed = session, False
+            try:
+                yield
+                if self._batch.failed:
+                    raise BatchAborted("a statement of the batch failed")
+            finally:
+                self._batch.session = None
 
     def ping(self) -> None:
         """Raise if the database cannot answer ``SELECT 1``."""

@@ -252,7 +252,8 @@ def test_a_token_alone_does_not_overwrite_capabilities(
 
 
 def test_concurrent_queries_are_served_in_parallel(
-    client: zenoh.Session, engine: Engine, monkeypatch: pytest.MonkeyPatch
+    client: zenoh.Session, engine: Engine, dispatcher: Dispatcher,
+    monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     real = engine.pull_job
 
@@ -269,7 +270,12 @@ def test_concurrent_queries_are_served_in_parallel(
     for t in threads:
         t.join()
     assert results == ["ok"] * 4
-    assert time.monotonic() - t0 < 1.0
+    if engine.store.db.is_sqlite:
+        # One writer at a time: the pulls that queued behind the first one's transaction were
+        # committed together in the next (group commit), not in three more transactions.
+        assert dispatcher.group_stats.largest >= 2
+    else:  # overlapping group commits
+        assert time.monotonic() - t0 < 1.0
 
 
 def test_close_is_idempotent_and_stops_answering(dispatcher: Dispatcher, port: int) -> None:
