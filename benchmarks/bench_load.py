@@ -32,6 +32,15 @@ PostgreSQL schema), then:
    execution that was never acknowledged, and every completed trial has exactly its
    executions.
 
+Options for issue 18's other questions: ``--group-commit 1`` runs the server without group
+commit (each pull and report its own transaction) for a before/after in one session;
+``--execution-seconds S`` makes every execution take S s on the robot, and
+``--gp-campaigns 10 --trials 500`` gives the "10 campaigns of 500 trials" case, whose figure
+is ``job_wait_while_budget_left_ms``: how long idle agents waited for a job while some
+campaign could still queue trials (p50/p99/max, and how many waits exceeded 1 s).
+``--skip-unloaded`` leaves out parts 1 and 3; ``--py-spy PATH`` records a sampling profile of
+the server during the load phase (collapsed stacks of the GIL holder, ``--profile-out``).
+
 Also measured in the same run: a bare Zenoh query (``bench_zenoh.zenoh_baseline``), and the
 ratios of the round trips to it. Prints one JSON object.
 """
@@ -68,15 +77,21 @@ IN_FLIGHT = 8
 # -- the agent processes ----------------------------------------------------------------------
 
 
-def agent_pool(endpoint: str, names: list[str], out: Path, stop_file: Path) -> None:
+def agent_pool(endpoint: str, names: list[str], out: Path, stop_file: Path,
+               execution_s: float = 0.0) -> None:
     """Run one agent per name as threads over one Zenoh session until ``stop_file`` exists;
-    write every timing and acknowledgement to ``out`` (JSON)."""
+    write every timing and acknowledgement to ``out`` (JSON). ``execution_s``: seconds each
+    execution takes on the robot (a sleep on top of the trivial backend's instant metrics).
+
+    ``job_wait``: [wall-clock time it ended, s] of every wait for a job, from the moment the
+    agent was idle (its last report acknowledged, or its start) until a pull gave it a job.
+    """
     session = zenoh.open(zenoh_config(mode="client", connect=[endpoint]))
     backend = TrivialBackend()
     caps = backend.capabilities()
     lock = threading.Lock()
     log: dict[str, list[Any]] = {"pull_job": [], "pull_empty": [], "report": [], "acks": [],
-                                 "errors": []}
+                                 "errors": [], "job_wait": []}
 
     def query(key: str, payload: bytes) -> Any | None:
         t0 = time.perf_counter()
@@ -91,6 +106,7 @@ def agent_pool(endpoint: str, names: list[str], out: Path, stop_file: Path) -> N
 
     def agent(name: str) -> None:
         request = wire.encode(wire.JobRequest(agent=name, capabilities=caps))
+        idle_since = time.perf_counter()
         while not stop_file.exists():
             got = query(wire.JOBS_PULL, request)
             if got is None:
@@ -105,8 +121,11 @@ def agent_pool(endpoint: str, names: list[str], out: Path, stop_file: Path) -> N
             job = reply.job
             with lock:
                 log["pull_job"].append(dt)
+                log["job_wait"].append([time.time(), time.perf_counter() - idle_since])
             for index, seed in zip(job.executions, job.seeds, strict=True):
                 started = datetime.now(UTC)
+                if execution_s > 0:
+                    time.sleep(execution_s)
                 metrics = backend.run_execution(job.params, job.theta, seed,
                                                 context=job.context, system=job.system)
                 result = wire.encode(wire.ExecutionResult(
@@ -123,6 +142,7 @@ def agent_pool(endpoint: str, names: list[str], out: Path, stop_file: Path) -> N
                 with lock:
                     log["report"].append(dt)
                     log["acks"].append([int(job.trial_id), index, ack.status])
+            idle_since = time.perf_counter()
 
     threads = [threading.Thread(target=agent, args=(n,), daemon=True) for n in names]
     for t in threads:
@@ -234,6 +254,18 @@ def proposal_latency(trials: list[Any], strategies: dict[int, str]) -> dict[str,
     return out
 
 
+def job_waits(waits: list[list[float]], trials: list[Any]) -> dict[str, Any]:
+    """How long idle agents waited for a job (ms), counting the waits that ended before the
+    last trial of all campaigns was queued: until then some campaign still had budget to
+    propose, so a wait was the server's doing (afterwards there is nothing left to hand out)."""
+    last_queued = max(_when(r[2]) for r in trials).timestamp()
+    counted = [w for end, w in waits if end <= last_queued]
+    if len(counted) < 2:
+        return {"n": len(counted)}
+    return {**percentiles(counted), "max": round(max(counted) * 1000, 1),
+            "over_1_s": sum(w > 1.0 for w in counted), "all_waits": len(waits)}
+
+
 def load(fleet: Fleet, args: argparse.Namespace) -> dict[str, Any]:
     names = [f"load-{i}" for i in range(args.agents)]
     groups = [names[k::args.processes] for k in range(args.processes)]
@@ -253,7 +285,7 @@ def load(fleet: Fleet, args: argparse.Namespace) -> dict[str, Any]:
     pools = [
         subprocess.Popen(
             [sys.executable, __file__, "--agent-pool", fleet.endpoint, str(out), str(stop_file),
-             *group], cwd=REPO, env=fleet.env,
+             str(args.execution_seconds), *group], cwd=REPO, env=fleet.env,
         )
         for group, out in zip(groups, outs, strict=True)
     ]
@@ -304,6 +336,7 @@ def load(fleet: Fleet, args: argparse.Namespace) -> dict[str, Any]:
         "server_cpu_percent_of_one_core": round(100 * (cpu1 - cpu0) / wall, 1),
         "server_peak_rss_mib": round(hwm, 1),
         "proposal_latency_ms": proposal_latency(trials, strategies),
+        "job_wait_while_budget_left_ms": job_waits(merged["job_wait"], trials),
     }
 
 
@@ -359,24 +392,27 @@ def bench(kind: str, args: argparse.Namespace, baseline: dict[str, Any]) -> dict
         with database(kind, workdir) as url:
             fleet = Fleet(url, workdir)
             try:
-                out: dict[str, Any] = {"unloaded": round_trips(fleet, args.rtt_trials)}
+                out: dict[str, Any] = {}
+                if not args.skip_unloaded:
+                    out["unloaded"] = round_trips(fleet, args.rtt_trials)
                 out["load"] = load(fleet, args)
             finally:
                 fleet.close()
-        with database(kind, workdir) as url:
-            out["store_alone"] = store_path(url, args.store_trials)
+        if not args.skip_unloaded:
+            with database(kind, workdir) as url:
+                out["store_alone"] = store_path(url, args.store_trials)
         base = baseline["p50"]
         out["ratio_to_zenoh_p50"] = {
             f"{phase}_{what}": round(out[phase][f"{what}_ms"]["p50"] / base, 1)
-            for phase in ("unloaded", "load") for what in ("pull_job", "report")
+            for phase in ("unloaded", "load") if phase in out for what in ("pull_job", "report")
         }
         return out
 
 
 def main() -> None:
     if len(sys.argv) > 1 and sys.argv[1] == "--agent-pool":
-        endpoint, out, stop_file, *names = sys.argv[2:]
-        agent_pool(endpoint, names, Path(out), Path(stop_file))
+        endpoint, out, stop_file, execution_s, *names = sys.argv[2:]
+        agent_pool(endpoint, names, Path(out), Path(stop_file), float(execution_s))
         return
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--db", choices=["sqlite", "postgres", "both"], default="both")
@@ -389,12 +425,21 @@ def main() -> None:
     parser.add_argument("--store-trials", type=int, default=300,
                         help="trials of the store-alone run")
     parser.add_argument("--timeout", type=float, default=600, help="s for the load phase")
+    parser.add_argument("--group-commit", type=int, default=None, metavar="N",
+                        help="the server's dispatch_group_commit (1: each request its own "
+                        "transaction, as before group commit)")
+    parser.add_argument("--execution-seconds", type=float, default=0.0,
+                        help="robot time per execution (a sleep in the agent), s")
+    parser.add_argument("--skip-unloaded", action="store_true",
+                        help="skip the one-client round trips and the store-alone run")
     parser.add_argument("--py-spy", default=None, metavar="PATH",
                         help="py-spy binary: profile the server during the load phase")
     parser.add_argument("--profile-out", type=Path, default=Path("out/bench_load"),
                         help="folder for the --py-spy profiles")
     args = parser.parse_args()
     kinds = ["sqlite", "postgres"] if args.db == "both" else [args.db]
+    if args.group_commit is not None:
+        os.environ["APETUNE_DISPATCH_GROUP_COMMIT"] = str(args.group_commit)  # the server's env
     baseline = zenoh_baseline()
     result: dict[str, Any] = {
         "machine": {

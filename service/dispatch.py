@@ -80,7 +80,8 @@ class Dispatcher:
     16). Pulls and reports go through one :class:`~service.group_commit.GroupCommit`: while
     one transaction commits, the requests that arrive wait and are committed together in the
     next (at most ``settings.dispatch_group_commit``), and each is answered after that commit;
-    one batch at a time on SQLite, ``GROUP_BATCHES_POSTGRESQL`` on PostgreSQL.
+    ``settings.dispatch_group_batches`` at a time (default one on SQLite,
+    ``GROUP_BATCHES_POSTGRESQL`` on PostgreSQL).
     Beyond ``max_pending`` queries waiting or in progress, new ones
     are answered ``unavailable`` (retryable) at once. ``retry_after`` is the hint sent with an
     empty JobReply (default ``settings.agent_backoff_min_seconds``).
@@ -112,8 +113,10 @@ class Dispatcher:
             workers = settings.dispatch_workers or 16
         self._workers = max(1, int(workers))
         # SQLite has one writer at a time: a second batch would only wait for the first.
+        batches = settings.dispatch_group_batches or (
+            1 if settings.is_sqlite else GROUP_BATCHES_POSTGRESQL)
         self._group = GroupCommit(engine.batch, max_batch=settings.dispatch_group_commit,
-                                  batches=1 if settings.is_sqlite else GROUP_BATCHES_POSTGRESQL)
+                                  batches=batches)
         self._max_pending = max(1, int(max_pending))
         self._pending = 0
         self._retry_after = float(

@@ -95,6 +95,11 @@ class Settings(BaseSettings):
         description="pulls and reports committed in one transaction at most (1: each in its "
         "own); an agent is answered only after the commit of its request",
     )
+    dispatch_group_batches: int | None = Field(
+        default=None, ge=1, le=64,
+        description="group commits in flight at once; default 1 on SQLite (one writer at a "
+        "time) and 4 on PostgreSQL (a request waiting for a row lock holds up only its batch)",
+    )
     engine_proposal_workers: int = Field(
         default=4, ge=1, le=64,
         description="threads computing campaigns' next trials (one campaign per thread at a "

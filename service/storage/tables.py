@@ -37,14 +37,16 @@ the middle of a burst of concurrent reports).
   (the WAL is fsynced at checkpoints). A commit is in the operating system's hands when it
   returns, so the server's own crash loses nothing; only a power loss or kernel crash can drop
   the last commits (then those executions are missing again and are re-leased and re-run with
-  the same seeds). ``FULL`` would cost an fsync per report. Group commit would buy nothing
-  here: there is no per-commit fsync to share, and one writer at a time is SQLite's rule.
+  the same seeds). ``FULL`` would cost an fsync per report. There is no per-commit fsync to
+  share, but group commit (``Database.batch``) still saves a BEGIN IMMEDIATE, a COMMIT and a
+  pass of the process lock per request; one batch at a time, SQLite's one writer.
 - **PostgreSQL**: the server's defaults, ``synchronous_commit=on`` (a commit returns once its
   WAL record is flushed: ~7 ms on this machine's disk, 0.1 ms with ``off``, which would lose
-  acknowledged commits if PostgreSQL itself crashed, so we do not use it). PostgreSQL flushes
-  the WAL of concurrent commits together, so group commit comes from running several
-  transactions at once (the dispatcher's 16 workers on PostgreSQL) while every
-  acknowledgement still waits for its own commit.
+  acknowledged commits if PostgreSQL itself crashed, so we do not use it). Group commit: the
+  dispatcher runs the pulls and reports that wait at the same moment in one transaction
+  (``Database.batch``, a savepoint each; ``service.group_commit``), a few such batches at
+  once (PostgreSQL also flushes concurrent commits together); every acknowledgement still
+  waits for the commit that stored it.
 
 All timestamps are timezone-aware UTC in Python. SQLite stores them as naive UTC text, so SQL
 comparisons of timestamps (lease expiry) stay correct there too.

@@ -451,6 +451,112 @@ def test_server_killed_in_a_burst_of_reports_keeps_every_acknowledged_one(
     fleet.finish()
 
 
+@pytest.fixture
+def postgres_db() -> Iterator[str]:
+    yield from _postgres_schema_url()
+
+
+@pytest.fixture
+def fleet_pg(tmp_path: Path, postgres_db: str) -> Iterator[Fleet]:
+    yield from _fleet(tmp_path, postgres_db)
+
+
+@pytest.mark.postgres
+def test_server_killed_in_the_middle_of_a_group_commit_loses_nothing_acknowledged(
+    fleet_pg: Fleet,
+) -> None:
+    """kill -9 while a group commit of three reports has written two of them and waits for a
+    row lock on the third's trial (another connection holds it): none of the three was
+    acknowledged and none is stored; the report committed in the batch before is both; after
+    a restart the campaign completes with each execution exactly once.
+
+    PostgreSQL only: there another connection can hold one trial's row lock and stop a batch
+    halfway deterministically (on SQLite a batch holds the database's one write slot)."""
+    fleet = fleet_pg
+    fleet.env.update({"APETUNE_DISPATCH_GROUP_BATCHES": "1", "APETUNE_LEASE_SECONDS": "120"})
+    fleet.start_server()
+    trials = 4
+    cid = fleet.create_campaign(budget=trials, executions_per_trial=2, parallel_trials=trials)
+    wait_for(lambda: fleet.get(f"/api/campaigns/{cid}")["progress"]["trials_queued"] == trials,
+             20, "the trials to be queued")
+    session = zenoh.open(zenoh_config(mode="client", connect=[fleet.endpoint]))
+    caps = wire.Capabilities(systems=["sim"], contexts={"sim": ["DN"]})
+    metrics = wire.Metrics(sse=0.1, ape=0.01, sol=100.0, aol=1.0, n_obs=100)
+    acks: dict[tuple[int, int], str] = {}
+    locker = create_engine(fleet.db_url)
+    held = [locker.connect(), locker.connect()]  # each holds one trial's row lock
+
+    def report(job: wire.Job, agent: str) -> None:
+        now = datetime.now(UTC)
+        result = wire.encode(wire.ExecutionResult(
+            job_id=job.job_id, trial_id=job.trial_id, index=0, metrics=metrics, agent=agent,
+            started_at=now, finished_at=now,
+        ))
+        try:
+            replies = list(session.get(wire.RESULTS_REPORT, payload=result, timeout=60))
+        except zenoh.ZError:
+            return
+        if replies and replies[0].ok is not None:
+            acks[(int(job.trial_id), 0)] = wire.decode_any(bytes(replies[0].ok.payload)).status
+
+    def waiting_with_writes() -> int:
+        """Server transactions that wait for a lock after inserting executions."""
+        return fleet.sql(
+            "SELECT count(DISTINCT a.pid) FROM pg_stat_activity a JOIN pg_locks l "
+            "ON l.pid = a.pid WHERE a.wait_event_type = 'Lock' AND l.granted "
+            "AND l.relation = 'executions'::regclass AND l.mode = 'RowExclusiveLock'")[0][0]
+
+    def waiting() -> int:
+        return fleet.sql("SELECT count(*) FROM pg_stat_activity WHERE wait_event_type = 'Lock' "
+                         "AND query LIKE '%FOR UPDATE%'")[0][0]
+
+    threads: list[threading.Thread] = []
+
+    def send(job: wire.Job, agent: str) -> None:
+        threads.append(threading.Thread(target=report, args=(job, agent)))
+        threads[-1].start()
+
+    try:
+        names = [f"robot-{k}" for k in range(trials)]
+        jobs = []
+        for name in names:
+            request = wire.encode(wire.JobRequest(agent=name, capabilities=caps))
+            (reply,) = list(session.get(wire.JOBS_PULL, payload=request, timeout=10))
+            jobs.append(wire.decode_job_reply(bytes(reply.ok.payload)).job)
+        first, mid_a, mid_b, last = jobs
+        for conn, job in zip(held, (first, last), strict=True):
+            conn.execute(text("SELECT id FROM trials WHERE id = :t FOR UPDATE"),
+                         {"t": int(job.trial_id)})
+        send(first, names[0])  # batch 1: waits for the first lock
+        wait_for(lambda: waiting() == 1, 20, "the first batch to wait for its row lock")
+        send(mid_a, names[1])
+        send(mid_b, names[2])
+        time.sleep(1.0)  # both queued behind batch 1 (one batch at a time here)
+        send(last, names[3])
+        time.sleep(1.0)
+        held[0].rollback()  # batch 1 commits; batch 2 writes two reports, waits on the third
+        wait_for(lambda: waiting_with_writes() == 1, 20,
+                 "the second batch to stop halfway, after writing")
+        assert acks == {(int(first.trial_id), 0): "recorded"}
+        fleet.kill_server()
+        held[1].rollback()
+        for t in threads:
+            t.join(70)
+    finally:
+        for conn in held:
+            conn.close()
+        locker.dispose()
+        session.close()
+    stored = {(t, i) for t, i, _ in fleet.executions(cid)}
+    assert acks == {(int(first.trial_id), 0): "recorded"}, "answered from an uncommitted batch"
+    assert stored == {(int(first.trial_id), 0)}, "a batch was committed in part"
+    fleet.start_server()
+    fleet.start_agent("fast", "--robot", "trivial")
+    fleet.wait_completed(cid, timeout=90)
+    fleet.assert_exact(cid, budget=trials, per_trial=2)
+    fleet.finish()
+
+
 def test_eight_agents_never_share_a_trial(fleet_any: Fleet) -> None:
     fleet = fleet_any
     fleet.start_server()
