@@ -8,6 +8,7 @@ import math
 import time
 import uuid
 from collections.abc import Callable, Iterable, Mapping, Sequence
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, replace
 from datetime import datetime, timedelta
 from functools import lru_cache
@@ -436,6 +437,10 @@ class SqlStore(Store):
     # -- plumbing ---------------------------------------------------------------------------
 
     def _retry(self, fn: Callable[[], T]) -> T:
+        if self.db.in_batch:
+            # A savepoint of a group commit: its error aborts the batch (Database.batch),
+            # whose caller runs every write again on its own, with these retries.
+            return fn()
         for attempt in range(self.MAX_RETRIES):
             try:
                 return fn()
@@ -1551,6 +1556,10 @@ class SqlStore(Store):
         for trial_id, reason, n in rows:
             out.setdefault(int(trial_id), dict.fromkeys(LEASE_LOSSES, 0))[reason] = int(n)
         return out
+    # -- group commit -----------------------------------------------------------------------
+
+    def batch(self) -> AbstractContextManager[None]:
+        return self.db.batch()
 
     # -- housekeeping -----------------------------------------------------------------------
 
