@@ -398,6 +398,12 @@ class Database:
 
     @contextmanager
     def read(self) -> Iterator[Session]:
+        outer: Session | None = getattr(self._batch, "session", None)
+        if outer is not None:
+            # Inside this thread's batch, read what the batch wrote: another connection would
+            # see the state before it (e.g. a lease that a failure report of the batch ended).
+            yield outer
+            return
         # One in-memory SQLite connection cannot serve two threads at once: serialise reads too.
         guard = self._lock if self.is_memory else nullcontext()
         # The session begins a transaction at its first query; closing it rolls that back.
