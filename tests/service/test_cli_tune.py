@@ -68,9 +68,10 @@ def test_acquisition_option_reaches_gp_bo(tmp_path: Path) -> None:
         (["--acquisition", "XX"], "unknown acq_func 'XX'"),
         (["--json", "."], "is a directory"),
         (["--executions-policy", "racing"], "--executions-policy must be fixed or adaptive"),
-        (["--executions-policy", "adaptive", "--min-executions", "1"], "2 <= min <= max"),
+        (["--executions-policy", "adaptive", "--min-executions", "0"],
+         "executions min must be an integer >= 1"),
         (["--executions-policy", "adaptive", "--min-executions", "6", "--max-executions", "3"],
-         "2 <= min <= max"),
+         "1 <= min <= max"),
     ],
 )
 def test_bad_arguments_give_a_one_line_error(args: list[str], message: str) -> None:
