@@ -321,20 +321,15 @@ _PAGED = {200: {"headers": paging.PAGE_HEADERS, "description": "one page of the 
                 "(service.paging: limit, cursor; Link rel=next, X-Total-Count)"}}
 
 
-def _json(adapter: TypeAdapter[Any], rows: Sequence[TrialRow] | Sequence[ExecutionRow]) -> Response:
-    return Response(_dump(adapter, rows), media_type="application/json")
-
-
-def _dump(adapter: TypeAdapter[Any], rows: Sequence[Any]) -> bytes:
+def _dump(adapter: TypeAdapter[Any], rows: Sequence[TrialRow] | Sequence[ExecutionRow]) -> bytes:
     return adapter.dump_json(adapter.validate_python(rows, from_attributes=True))
 
 
 def _paged_in_memory(request: Request, page: PageRequest, lst: str, rows: Sequence[Any],
-                     key: Callable[[Any], Any], dump: Callable[[Sequence[Any]], bytes]
-                     ) -> Response:
+                     key: Callable[[Any], Any], key_type: type[int] | type[str],
+                     dump: Callable[[Sequence[Any]], bytes]) -> Response:
     """One page of a short list held in memory, sorted by ``key`` (agents, executions of one
     trial, systems): keyset paging as the stored lists have it."""
-    key_type = int if not rows or isinstance(key(rows[0]), int) else str
     rest = paging.after_key(rows, key, page.after(lst, key_type))
     part = rest[: page.limit]
     last = key(part[-1]) if len(rest) > page.limit else None
@@ -643,11 +638,9 @@ def create_app(
             raise paging.bad_query("offset", "give cursor or offset, not both", offset)
         rows = eng.list_trials(campaign_id, offset=offset or 0, limit=page.limit + 1,
                                after_seq=after)
-        counts = eng.store.trial_counts([campaign_id])[campaign_id]
-        total = counts.queued + counts.leased + counts.completed + counts.cancelled
         last = rows[page.limit - 1].seq if len(rows) > page.limit else None
         return paging.paged(_dump(_TRIALS, rows[: page.limit]), request, page, "trials", last,
-                            total)
+                            eng.count_trials(campaign_id))
 
     @app.get("/api/campaigns/{campaign_id}/trials/{trial_id}/executions",
              response_model=list[ExecutionOut], tags=["campaigns"], dependencies=reading,
@@ -657,7 +650,7 @@ def create_app(
     ) -> Response:
         """Executions recorded for a trial, by index; paged."""
         rows = eng.list_executions(campaign_id, trial_id)  # at most the trial's executions
-        return _paged_in_memory(request, page, "executions", rows, lambda e: e.index,
+        return _paged_in_memory(request, page, "executions", rows, lambda e: e.index, int,
                                 lambda part: _dump(_EXECUTIONS, part))
 
     @app.post("/api/campaigns/{campaign_id}/validate", dependencies=mutating,
@@ -756,7 +749,7 @@ def create_app(
     def list_agents(request: Request, page: Page) -> Response:
         """Agents seen by the server, online or not, by name; paged."""
         rows = sorted(eng.list_agents(), key=lambda a: a.name)
-        return _paged_in_memory(request, page, "agents", rows, lambda a: a.name,
+        return _paged_in_memory(request, page, "agents", rows, lambda a: a.name, str,
                                 lambda part: _AGENTS.dump_json([_agent_out(a) for a in part]))
 
     @app.get("/api/systems", tags=["systems"], response_model=list[dict[str, Any]],
@@ -766,7 +759,7 @@ def create_app(
         they are called, parameters with units, ranges and current values, state and filter
         settings; paged."""
         rows = list(enumerate(SYSTEMS))
-        return _paged_in_memory(request, page, "systems", rows, lambda r: r[0],
+        return _paged_in_memory(request, page, "systems", rows, lambda r: r[0], int,
                                 lambda part: _SYSTEMS.dump_json([_system_out(s) for _, s in part]))
 
     @app.get("/api/health", response_model=HealthOut, tags=["health"],

@@ -1019,6 +1019,11 @@ class Engine:
         return self.store.list_trials(campaign_id, offset=offset, limit=limit,
                                       after_seq=after_seq)
 
+    def count_trials(self, campaign_id: int) -> int:
+        """How many trials a campaign has, in any state (a trial list's length)."""
+        n = self.store.trial_counts([campaign_id]).get(campaign_id, TrialCounts())
+        return n.queued + n.leased + n.completed + n.cancelled
+
     def list_executions(self, campaign_id: int, trial_id: int) -> list[ExecutionRow]:
         """Executions of a trial of that campaign (NotFound if either is unknown or unrelated)."""
         self.store.get_campaign(campaign_id)
