@@ -146,7 +146,8 @@ def run(backend: str, args: argparse.Namespace) -> dict[str, Any]:
         settings = Settings(database_url=url)
         with serve(settings) as base, httpx.Client(base_url=base, timeout=30) as client:
             detail = measure(client, f"/api/campaigns/{cid}", args.requests)
-            trials = measure(client, f"/api/campaigns/{cid}/trials", args.requests)
+            # A list pages (50 by default): ask for the whole 1,000 as before paging.
+            trials = measure(client, f"/api/campaigns/{cid}/trials?limit=1000", args.requests)
             got = client.get(f"/api/campaigns/{cid}").json()["progress"]
             assert got["trials_completed"] == args.trials, got
     return {"writes": writes, "campaign_detail": detail, "trial_list": trials}
