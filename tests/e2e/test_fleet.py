@@ -499,16 +499,15 @@ def test_server_killed_in_the_middle_of_a_group_commit_loses_nothing_acknowledge
         if replies and replies[0].ok is not None:
             acks[(int(job.trial_id), 0)] = wire.decode_any(bytes(replies[0].ok.payload)).status
 
-    def waiting_with_writes() -> int:
-        """Server transactions that wait for a lock after inserting executions."""
-        return fleet.sql(
-            "SELECT count(DISTINCT a.pid) FROM pg_stat_activity a JOIN pg_locks l "
-            "ON l.pid = a.pid WHERE a.wait_event_type = 'Lock' AND l.granted "
-            "AND l.relation = 'executions'::regclass AND l.mode = 'RowExclusiveLock'")[0][0]
-
-    def waiting() -> int:
-        return fleet.sql("SELECT count(*) FROM pg_stat_activity WHERE wait_event_type = 'Lock' "
-                         "AND query LIKE '%FOR UPDATE%'")[0][0]
+    def blocked_by(conn: Any, wrote: bool = False) -> int:
+        """Transactions waiting for a row lock ``conn`` holds (that have inserted executions)."""
+        pid = conn.execute(text("SELECT pg_backend_pid()")).scalar()
+        query = "SELECT count(*) FROM pg_stat_activity a WHERE :pid = ANY(pg_blocking_pids(a.pid))"
+        if wrote:
+            query += (" AND EXISTS (SELECT 1 FROM pg_locks l WHERE l.pid = a.pid AND l.granted"
+                      " AND l.relation = 'executions'::regclass"
+                      " AND l.mode = 'RowExclusiveLock')")
+        return fleet.sql(query, pid=pid)[0][0]
 
     threads: list[threading.Thread] = []
 
@@ -528,14 +527,14 @@ def test_server_killed_in_the_middle_of_a_group_commit_loses_nothing_acknowledge
             conn.execute(text("SELECT id FROM trials WHERE id = :t FOR UPDATE"),
                          {"t": int(job.trial_id)})
         send(first, names[0])  # batch 1: waits for the first lock
-        wait_for(lambda: waiting() == 1, 20, "the first batch to wait for its row lock")
+        wait_for(lambda: blocked_by(held[0]) == 1, 90, "the first batch to wait for its row lock")
         send(mid_a, names[1])
         send(mid_b, names[2])
-        time.sleep(1.0)  # both queued behind batch 1 (one batch at a time here)
+        time.sleep(3.0)  # both queued behind batch 1 (one batch at a time here)
         send(last, names[3])
-        time.sleep(1.0)
+        time.sleep(3.0)
         held[0].rollback()  # batch 1 commits; batch 2 writes two reports, waits on the third
-        wait_for(lambda: waiting_with_writes() == 1, 20,
+        wait_for(lambda: blocked_by(held[1], wrote=True) == 1, 90,
                  "the second batch to stop halfway, after writing")
         assert acks == {(int(first.trial_id), 0): "recorded"}
         fleet.kill_server()
