@@ -236,7 +236,7 @@ def campaigns(args: argparse.Namespace, work: Path) -> dict:
                 "validation_sse": validation_sse(runner, held, params),
                 "params": params,
                 "dropped": sum(r.dropped for r in campaign.records),
-                "trial_value": best.raw(campaign.objective),
+                "trial_value": best.metrics.get(objective),
             }
             print(json.dumps({"seed": seed, "objective": objective, **row[objective],  # type: ignore[dict-item]
                               "current_validation_sse": current}), file=sys.stderr, flush=True)
