@@ -240,8 +240,13 @@ def test_compare_page_of_a_demo_like_run_states_its_verdict(site: Site, page: Pa
     hover = page.page.locator('[data-figure="validation"] .hoverlayer .hovertext').first
     hover.wait_for(timeout=5_000)
     assert "theta_1 = " in (hover.text_content() or "")
-    # A click on a point of B's convergence opens B's trial.
-    x, y = _point_centre(page, "b.convergence")
+    # A click on a point of B's convergence opens B's trial: a point off the "best so far"
+    # line, which passes through every new best and would take the click instead.
+    xs, ys, best = page.page.evaluate(
+        "n => { const d = document.querySelector(`[data-figure='${n}']`).data;"
+        " return [d[0].x, d[0].y, d[1].y]; }", "b.convergence")
+    off = next(i for i, (x, y) in enumerate(zip(xs, ys, strict=True)) if y != best[x - 1])
+    x, y = _point_centre(page, "b.convergence", index=off)
     with page.page.expect_navigation(timeout=10_000):
         page.page.mouse.click(x, y)
     assert re.search(rf"/campaigns/{b}/trials/\d+$", page.page.url), page.page.url

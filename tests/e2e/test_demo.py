@@ -42,8 +42,8 @@ def test_demo_finishes_writes_the_report_and_prints_the_url(tmp_path: Path) -> N
     assert "http://" not in proc.stdout, proc.stdout
     assert re.search(r"Verdict: .*(better than|as good as|worse than|Inconclusive)",
                      proc.stdout), proc.stdout
-    assert "(m/s)² + (rad/s)²" in proc.stdout and "3 campaigns per side" in proc.stdout
-    assert "Tuning luck" in proc.stdout and "every pairing" in proc.stdout
+    # One pair by default (``--replicates N`` for more): the verdict says it rests on one run.
+    assert "(m/s)² + (rad/s)²" in proc.stdout and "one campaign per side" in proc.stdout
     assert f"report written to {out}" in " ".join(proc.stdout.split())
     assert "stopped the agents and the server" in proc.stderr
     data = tmp_path / "demo-data"
@@ -55,7 +55,7 @@ def test_demo_finishes_writes_the_report_and_prints_the_url(tmp_path: Path) -> N
     assert re.search(r'class="verdict v-(better|as_good|worse|inconclusive)"', html)
     assert not re.search(r"<script[^>]+src=", html), "the report loads a script from elsewhere"
     assert "24 / 24" in html  # the first pair used its whole budget
-    assert 'data-testid="replicate-verdict"' in html and "one run per side" in html
+    assert 'data-testid="replicate-verdict"' not in html and "one campaign per side" in html
     assert html.count('data-testid="a.val-mean"') == 1
     # Last, so that a slow run on a shared machine still checks everything above.
     assert seconds < 180, f"the demo took {seconds:.0f} s"
