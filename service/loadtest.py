@@ -9,7 +9,9 @@ many agents as threads, and the exactness check of the database afterwards.
   instant metrics, so the server, Zenoh and the database are the only work). To fit 50 agents
   on 2 shared cores they are threads: a few agent processes (``python -m service.loadtest
   --agent-pool``), each with one Zenoh client session and one thread per agent name running
-  the agent's protocol (pull → run every execution → report each until acknowledged → pull).
+  the agent's protocol (pull → run every execution, optionally taking ``execution_s`` s each →
+  report each until acknowledged → pull), logging latencies and each idle agent's wait for a
+  job. Optionally a py-spy profile of the server during the load phase.
   They declare no liveliness tokens (the server registers agents on their pulls).
 * :func:`check_database`: every execution acknowledged ``recorded`` is stored, none was
   acknowledged ``recorded`` twice, nothing stored was never acknowledged, every completed trial
@@ -183,15 +185,21 @@ class Fleet:
                 p.kill()
 
 
-def agent_pool(endpoint: str, names: list[str], out: Path, stop_file: Path) -> None:
+def agent_pool(endpoint: str, names: list[str], out: Path, stop_file: Path,
+               execution_s: float = 0.0) -> None:
     """Run one agent per name as threads over one Zenoh session until ``stop_file`` exists;
-    write every timing and acknowledgement to ``out`` (JSON)."""
+    write every timing and acknowledgement to ``out`` (JSON). ``execution_s``: seconds each
+    execution takes on the robot (a sleep on top of the trivial backend's instant metrics).
+
+    ``job_wait``: [wall-clock time it ended, s] of every wait for a job, from the moment the
+    agent was idle (its last report acknowledged, or its start) until a pull gave it a job.
+    """
     session = zenoh.open(zenoh_config(mode="client", connect=[endpoint]))
     backend = TrivialBackend()
     caps = backend.capabilities()
     lock = threading.Lock()
     log: dict[str, list[Any]] = {"pull_job": [], "pull_empty": [], "report": [], "acks": [],
-                                 "errors": [], "jobs_by": []}
+                                 "errors": [], "jobs_by": [], "job_wait": []}
 
     def query(key: str, payload: bytes) -> Any | None:
         t0 = time.perf_counter()
@@ -206,6 +214,7 @@ def agent_pool(endpoint: str, names: list[str], out: Path, stop_file: Path) -> N
 
     def agent(name: str) -> None:
         request = wire.encode(wire.JobRequest(agent=name, capabilities=caps))
+        idle_since = time.perf_counter()
         while not stop_file.exists():
             got = query(wire.JOBS_PULL, request)
             if got is None:
@@ -221,8 +230,11 @@ def agent_pool(endpoint: str, names: list[str], out: Path, stop_file: Path) -> N
             with lock:
                 log["pull_job"].append(dt)
                 log["jobs_by"].append(name)
+                log["job_wait"].append([time.time(), time.perf_counter() - idle_since])
             for index, seed in zip(job.executions, job.seeds, strict=True):
                 started = datetime.now(UTC)
+                if execution_s > 0:
+                    time.sleep(execution_s)
                 metrics = backend.run_execution(job.params, job.theta, seed,
                                                 context=job.context, system=job.system)
                 result = wire.encode(wire.ExecutionResult(
@@ -239,6 +251,7 @@ def agent_pool(endpoint: str, names: list[str], out: Path, stop_file: Path) -> N
                 with lock:
                     log["report"].append(dt)
                     log["acks"].append([int(job.trial_id), index, ack.status])
+            idle_since = time.perf_counter()
 
     threads = [threading.Thread(target=agent, args=(n,), daemon=True) for n in names]
     for t in threads:
@@ -337,7 +350,7 @@ class LoadRun:
     CPU seconds over it, its peak resident memory (MiB), and the agents' merged log
     (``pull_job``, ``pull_empty``, ``report``: latencies in s; ``acks``: [trial, index,
     status]; ``errors``: error replies and missing replies; ``jobs_by``: the agent of each
-    job)."""
+    job; ``job_wait``: [end, s] of each idle agent's wait for a job, see :func:`agent_pool`)."""
 
     wall_s: float
     server_cpu_s: float
@@ -345,10 +358,39 @@ class LoadRun:
     log: dict[str, list[Any]]
 
 
+@contextmanager
+def sampling_profile(py_spy: str | None, pid: int, output: Path | None) -> Iterator[None]:
+    """While the block runs, a py-spy sampling profile of process ``pid`` into ``output``
+    (collapsed stacks of the GIL holder, one line per stack: "frame;frame;... count"), for
+    finding where a request's time goes; nothing when ``py_spy`` (the binary) is None."""
+    if py_spy is None:
+        yield
+        return
+    if output is None:
+        raise ValueError("a py-spy profile needs an output path")
+    output.parent.mkdir(parents=True, exist_ok=True)
+    spy = subprocess.Popen(
+        [py_spy, "record", "--pid", str(pid), "--rate", "250", "--format", "raw", "--gil",
+         "--output", str(output)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    try:
+        yield
+    finally:
+        spy.send_signal(signal.SIGINT)  # py-spy writes its profile on SIGINT
+        spy.wait(60)
+
+
 def run_load(fleet: Fleet, cids: list[int], agents: int, processes: int,
-             timeout: float) -> LoadRun:
+             timeout: float, *, execution_s: float = 0.0, poll: float = 0.25,
+             py_spy: str | None = None, profile: Path | None = None) -> LoadRun:
     """Serve campaigns ``cids`` with ``agents`` agents in ``processes`` processes until all
-    are completed (RuntimeError after ``timeout`` s); the agents are stopped either way."""
+    are completed (RuntimeError after ``timeout`` s); the agents are stopped either way.
+
+    ``execution_s``: robot time per execution (s, :func:`agent_pool`); ``poll``: seconds
+    between the completion checks (each one status read per campaign); ``py_spy`` and
+    ``profile``: a sampling profile of the server during the load phase
+    (:func:`sampling_profile`)."""
     names = [f"load-{i}" for i in range(agents)]
     groups = [names[k::processes] for k in range(processes)]
     stop_file = fleet.workdir / "stop"
@@ -360,16 +402,16 @@ def run_load(fleet: Fleet, cids: list[int], agents: int, processes: int,
     pools = [
         subprocess.Popen(
             [sys.executable, "-m", "service.loadtest", "--agent-pool", fleet.endpoint,
-             str(out), str(stop_file), *group], cwd=REPO, env=fleet.env,
+             str(out), str(stop_file), str(execution_s), *group], cwd=REPO, env=fleet.env,
         )
         for group, out in zip(groups, outs, strict=True)
     ]
     try:
-        # Four status reads a second: enough for the wall time, little load on the server.
-        wait_for(lambda: all(fleet.status(c)["status"] == "completed" for c in cids),
-                 timeout, "the campaigns", poll=0.25)
-        wall = time.monotonic() - t0
-        cpu1, hwm = proc_stats(fleet.server.pid)
+        with sampling_profile(py_spy, fleet.server.pid, profile):
+            wait_for(lambda: all(fleet.status(c)["status"] == "completed" for c in cids),
+                     timeout, "the campaigns", poll=poll)
+            wall = time.monotonic() - t0
+            cpu1, hwm = proc_stats(fleet.server.pid)
     finally:
         stop_file.touch()
         for p in pools:
@@ -382,12 +424,21 @@ def run_load(fleet: Fleet, cids: list[int], agents: int, processes: int,
     return LoadRun(wall, cpu1 - cpu0, hwm, merged)
 
 
+USAGE = ("usage: python -m service.loadtest --agent-pool ENDPOINT OUT STOP_FILE "
+         "EXECUTION_SECONDS NAME...")
+
+
 def main() -> None:
-    """``python -m service.loadtest --agent-pool ENDPOINT OUT STOP_FILE NAME...``"""
-    if len(sys.argv) < 5 or sys.argv[1] != "--agent-pool":
-        sys.exit("usage: python -m service.loadtest --agent-pool ENDPOINT OUT STOP_FILE NAME...")
-    endpoint, out, stop_file, *names = sys.argv[2:]
-    agent_pool(endpoint, names, Path(out), Path(stop_file))
+    """``python -m service.loadtest --agent-pool ENDPOINT OUT STOP_FILE EXECUTION_SECONDS
+    NAME...`` (started by :func:`run_load`)."""
+    if len(sys.argv) < 6 or sys.argv[1] != "--agent-pool":
+        sys.exit(USAGE)
+    endpoint, out, stop_file, execution_s, *names = sys.argv[2:]
+    try:
+        seconds = float(execution_s)
+    except ValueError:
+        sys.exit(f"error: EXECUTION_SECONDS must be a number, not {execution_s!r}\n{USAGE}")
+    agent_pool(endpoint, names, Path(out), Path(stop_file), seconds)
 
 
 if __name__ == "__main__":
