@@ -3,7 +3,8 @@
     python benchmarks/bench_load.py [--db sqlite|postgres|both] [--agents 50] [--processes 5]
                                     [--campaigns 10] [--gp-campaigns 2] [--trials 60]
 
-For each database a real server process is started on a fresh database (``bench_zenoh.Fleet``:
+For each database a real server process is started on a fresh database (the load harness
+shared with ``tests/e2e/test_load.py``, ``service.loadtest``: ``Fleet`` runs
 ``python -m service.cli server``, Zenoh router on loopback, a SQLite file or a throw-away
 PostgreSQL schema), then:
 
@@ -13,8 +14,9 @@ PostgreSQL schema), then:
    random; ``--trials`` trials × 3 executions, 8 trials in flight each) served by ``--agents``
    agents on the trivial backend (``robot_agent.backends.TrivialBackend``: instant metrics, so
    the server, Zenoh and the database are the only work). To fit 50 agents on 2 shared cores,
-   the agents are threads: ``--processes`` agent processes, each with one Zenoh client
-   session and ``agents / processes`` threads, each thread an agent of its own name running
+   the agents are threads (``service.loadtest.run_load``): ``--processes`` agent processes,
+   each with one Zenoh client session and ``agents / processes`` threads, each thread an agent
+   of its own name running
    the agent's protocol (pull → run every execution → report each until acknowledged → pull).
    They do not declare liveliness tokens (the server registers agents on their pulls).
    Reported: executions/s (first to last ``recorded_at`` in the database), pull-with-job,
@@ -51,183 +53,29 @@ import argparse
 import json
 import os
 import platform
-import signal
-import subprocess
-import sys
 import tempfile
-import threading
 import time
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-import zenoh
-from bench_zenoh import REPO, Fleet, database, percentiles, round_trips, wait_for, zenoh_baseline
-from sqlalchemy import create_engine, event, text
+from bench_zenoh import round_trips, zenoh_baseline
+from sqlalchemy import event
 
 from robot_agent.backends import TrivialBackend
 from robot_agent.contract import messages as wire
-from robot_agent.contract.zenoh_config import zenoh_config
+from service.loadtest import (
+    EXECUTIONS,
+    Fleet,
+    as_utc,
+    check_database,
+    database,
+    percentiles,
+    run_load,
+)
 from service.storage import WILDCARD, NewCampaign, SqlStore
 
-EXECUTIONS = 3
 IN_FLIGHT = 8
-
-
-# -- the agent processes ----------------------------------------------------------------------
-
-
-def agent_pool(endpoint: str, names: list[str], out: Path, stop_file: Path,
-               execution_s: float = 0.0) -> None:
-    """Run one agent per name as threads over one Zenoh session until ``stop_file`` exists;
-    write every timing and acknowledgement to ``out`` (JSON). ``execution_s``: seconds each
-    execution takes on the robot (a sleep on top of the trivial backend's instant metrics).
-
-    ``job_wait``: [wall-clock time it ended, s] of every wait for a job, from the moment the
-    agent was idle (its last report acknowledged, or its start) until a pull gave it a job.
-    """
-    session = zenoh.open(zenoh_config(mode="client", connect=[endpoint]))
-    backend = TrivialBackend()
-    caps = backend.capabilities()
-    lock = threading.Lock()
-    log: dict[str, list[Any]] = {"pull_job": [], "pull_empty": [], "report": [], "acks": [],
-                                 "errors": [], "job_wait": []}
-
-    def query(key: str, payload: bytes) -> Any | None:
-        t0 = time.perf_counter()
-        replies = list(session.get(key, payload=payload, timeout=10))
-        dt = time.perf_counter() - t0
-        if not replies or replies[0].ok is None:
-            with lock:
-                log["errors"].append(bytes(replies[0].err.payload).decode("utf-8", "replace")
-                                     if replies else "no reply")
-            return None
-        return dt, wire.decode_any(bytes(replies[0].ok.payload))
-
-    def agent(name: str) -> None:
-        request = wire.encode(wire.JobRequest(agent=name, capabilities=caps))
-        idle_since = time.perf_counter()
-        while not stop_file.exists():
-            got = query(wire.JOBS_PULL, request)
-            if got is None:
-                time.sleep(0.05)
-                continue
-            dt, reply = got
-            if reply.job is None:
-                with lock:
-                    log["pull_empty"].append(dt)
-                time.sleep(min(0.2, max(0.02, reply.retry_after)))
-                continue
-            job = reply.job
-            with lock:
-                log["pull_job"].append(dt)
-                log["job_wait"].append([time.time(), time.perf_counter() - idle_since])
-            for index, seed in zip(job.executions, job.seeds, strict=True):
-                started = datetime.now(UTC)
-                if execution_s > 0:
-                    time.sleep(execution_s)
-                metrics = backend.run_execution(job.params, job.theta, seed,
-                                                context=job.context, system=job.system)
-                result = wire.encode(wire.ExecutionResult(
-                    job_id=job.job_id, trial_id=job.trial_id, index=index,
-                    metrics=wire.Metrics.model_validate(metrics), agent=name, started_at=started,
-                    finished_at=datetime.now(UTC),
-                ))
-                while True:  # as the agent does: retry until acknowledged
-                    got = query(wire.RESULTS_REPORT, result)
-                    if got is not None:
-                        break
-                    time.sleep(0.05)
-                dt, ack = got
-                with lock:
-                    log["report"].append(dt)
-                    log["acks"].append([int(job.trial_id), index, ack.status])
-            idle_since = time.perf_counter()
-
-    threads = [threading.Thread(target=agent, args=(n,), daemon=True) for n in names]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    session.close()
-    out.write_text(json.dumps(log))
-
-
-# -- the server process -----------------------------------------------------------------------
-
-
-def proc_stats(pid: int) -> tuple[float, float]:
-    """(user + system CPU seconds, peak resident memory in MiB) of a process, from /proc."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    ticks = os.sysconf("SC_CLK_TCK")
-    cpu = (int(fields[11]) + int(fields[12])) / ticks  # utime, stime
-    hwm = 0.0
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmHWM:"):
-            hwm = int(line.split()[1]) / 1024
-    return cpu, hwm
-
-
-def _when(value: Any) -> datetime:
-    if isinstance(value, str):  # SQLite returns the stored (naive UTC) text
-        value = datetime.fromisoformat(value)
-    return value if value.tzinfo else value.replace(tzinfo=UTC)
-
-
-def check_database(
-    db_url: str, cids: list[int], slow: set[int], acks: list[list[Any]]
-) -> dict[str, Any]:
-    ids = ",".join(str(int(c)) for c in cids)  # our own integers
-    db = create_engine(db_url)
-    try:
-        with db.connect() as conn:
-            stored = {
-                (int(t), int(i))
-                for t, i in conn.execute(text(
-                    "SELECT e.trial_id, e.exec_index FROM executions e JOIN trials t "
-                    f"ON t.id = e.trial_id WHERE t.campaign_id IN ({ids})"
-                ))
-            }
-            bad_trials = conn.execute(text(
-                "SELECT count(*) FROM trials t WHERE t.state = 'completed' AND t.campaign_id IN "
-                f"({ids}) AND (SELECT count(*) FROM executions e "
-                f"WHERE e.trial_id = t.id) != {EXECUTIONS}"
-            )).scalar()
-            recorded = [
-                (int(c), _when(at)) for c, at in conn.execute(text(
-                    "SELECT t.campaign_id, e.recorded_at FROM executions e JOIN trials t "
-                    f"ON t.id = e.trial_id WHERE t.campaign_id IN ({ids})"
-                ))
-            ]
-            trials = conn.execute(text(
-                "SELECT campaign_id, seq, created_at, completed_at FROM trials WHERE "
-                f"campaign_id IN ({ids}) ORDER BY campaign_id, seq"
-            )).all()
-    finally:
-        db.dispose()
-    ok = [(t, i) for t, i, status in acks if status == "recorded"]
-    acked = set(ok)
-    n = len(recorded)
-    first = min(at for _, at in recorded)
-    # The rate while every campaign has work: up to the last execution of the random ones
-    # (the gp-bo campaigns' tail runs at the speed of their GP fits, not of the server).
-    fast = [at for c, at in recorded if c not in slow] or [at for _, at in recorded]
-    end = max(fast)
-    window = sum(at <= end for _, at in recorded)
-    span = (end - first).total_seconds()
-    whole = (max(at for _, at in recorded) - first).total_seconds()
-    return {
-        "executions_stored": n,
-        "acknowledged_recorded": len(ok),
-        "lost": len(acked - stored),
-        "acknowledged_twice": len(ok) - len(acked),
-        "stored_never_acknowledged": len(stored - acked),
-        "completed_trials_with_wrong_execution_count": int(bad_trials),
-        "seconds": round(span, 3),
-        "executions_per_s": round(window / span, 1) if span > 0 else None,
-        "executions_per_s_including_gp_tail": round(n / whole, 1) if whole > 0 else None,
-        "_trials": trials,
-    }
 
 
 def proposal_latency(trials: list[Any], strategies: dict[int, str]) -> dict[str, Any]:
@@ -237,12 +85,12 @@ def proposal_latency(trials: list[Any], strategies: dict[int, str]) -> dict[str,
     for row in trials:
         by_campaign.setdefault(int(row[0]), []).append(row)
     for cid, rows in sorted(by_campaign.items()):
-        completions = sorted(_when(r[3]) for r in rows if r[3] is not None)
+        completions = sorted(as_utc(r[3]) for r in rows if r[3] is not None)
         waits = []
         for r in rows:
             if r[1] <= IN_FLIGHT:  # queued with the campaign, not a refill
                 continue
-            created = _when(r[2])
+            created = as_utc(r[2])
             before = [c for c in completions if c <= created]
             if before:
                 waits.append((created - before[-1]).total_seconds())
@@ -258,7 +106,7 @@ def job_waits(waits: list[list[float]], trials: list[Any]) -> dict[str, Any]:
     """How long idle agents waited for a job (ms), counting the waits that ended before the
     last trial of all campaigns was queued: until then some campaign still had budget to
     propose, so a wait was the server's doing (afterwards there is nothing left to hand out)."""
-    last_queued = max(_when(r[2]) for r in trials).timestamp()
+    last_queued = max(as_utc(r[2]) for r in trials).timestamp()
     counted = [w for end, w in waits if end <= last_queued]
     if len(counted) < 2:
         return {"n": len(counted)}
@@ -267,10 +115,6 @@ def job_waits(waits: list[list[float]], trials: list[Any]) -> dict[str, Any]:
 
 
 def load(fleet: Fleet, args: argparse.Namespace) -> dict[str, Any]:
-    names = [f"load-{i}" for i in range(args.agents)]
-    groups = [names[k::args.processes] for k in range(args.processes)]
-    stop_file = fleet.workdir / "stop"
-    outs = [fleet.workdir / f"pool-{k}.json" for k in range(len(groups))]
     strategies: dict[int, str] = {}
     for k in range(args.campaigns):
         strategy = "gp-bo" if k < args.gp_campaigns else "random"
@@ -278,45 +122,12 @@ def load(fleet: Fleet, args: argparse.Namespace) -> dict[str, Any]:
                              executions_per_trial=EXECUTIONS, parallel_trials=IN_FLIGHT)
         strategies[cid] = strategy
     cids = list(strategies)
-    wait_for(lambda: all(fleet.status(c)["progress"]["trials_queued"] > 0 for c in cids), 60,
-             "the first trials")
-    cpu0, _ = proc_stats(fleet.server.pid)
-    t0 = time.monotonic()
-    pools = [
-        subprocess.Popen(
-            [sys.executable, __file__, "--agent-pool", fleet.endpoint, str(out), str(stop_file),
-             str(args.execution_seconds), *group], cwd=REPO, env=fleet.env,
-        )
-        for group, out in zip(groups, outs, strict=True)
-    ]
-    spy = None
-    if args.py_spy is not None:
-        # A sampling profile of the server during the load phase only (collapsed stacks, one
-        # line per stack: "frame;frame;... count"), for finding where a request's time goes.
-        args.profile_out.mkdir(parents=True, exist_ok=True)
-        spy = subprocess.Popen(
-            [args.py_spy, "record", "--pid", str(fleet.server.pid), "--rate", "250",
-             "--format", "raw", "--gil", "--output",
-             str(args.profile_out / f"{fleet.db_url.split(':')[0].split('+')[0]}-server.txt")],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-        )
-    try:
-        wait_for(lambda: all(fleet.status(c)["status"] == "completed" for c in cids),
-                 args.timeout, "the campaigns")
-        wall = time.monotonic() - t0
-        cpu1, hwm = proc_stats(fleet.server.pid)
-    finally:
-        if spy is not None:
-            spy.send_signal(signal.SIGINT)  # py-spy writes its profile on SIGINT
-            spy.wait(60)
-        stop_file.touch()
-        for p in pools:
-            try:
-                p.wait(60)
-            except subprocess.TimeoutExpired:
-                p.send_signal(signal.SIGKILL)
-    logs = [json.loads(out.read_text()) for out in outs]
-    merged = {k: [x for log in logs for x in log[k]] for k in logs[0]}
+    kind = fleet.db_url.split(":")[0].split("+")[0]
+    # Completion polled 20 times a second, as when docs/BENCHMARKS.md's figures were taken.
+    run = run_load(fleet, cids, args.agents, args.processes, args.timeout,
+                   execution_s=args.execution_seconds, poll=0.05, py_spy=args.py_spy,
+                   profile=args.profile_out / f"{kind}-server.txt")
+    merged = run.log
     slow = {c for c, name in strategies.items() if name != "random"}
     check = check_database(fleet.db_url, cids, slow, merged["acks"])
     trials = check.pop("_trials")
@@ -326,15 +137,15 @@ def load(fleet: Fleet, args: argparse.Namespace) -> dict[str, Any]:
         "campaigns": {"total": args.campaigns, "gp-bo": args.gp_campaigns,
                       "trials_each": args.trials, "executions_per_trial": EXECUTIONS,
                       "in_flight_each": IN_FLIGHT},
-        "wall_s": round(wall, 2),
+        "wall_s": round(run.wall_s, 2),
         **check,
         "pull_job_ms": percentiles(merged["pull_job"]),
         "pull_empty_ms": percentiles(merged["pull_empty"]) if len(merged["pull_empty"]) > 1
         else {"n": len(merged["pull_empty"])},
         "report_ms": percentiles(merged["report"]),
         "error_replies": len(merged["errors"]),
-        "server_cpu_percent_of_one_core": round(100 * (cpu1 - cpu0) / wall, 1),
-        "server_peak_rss_mib": round(hwm, 1),
+        "server_cpu_percent_of_one_core": round(100 * run.server_cpu_s / run.wall_s, 1),
+        "server_peak_rss_mib": round(run.server_peak_rss_mib, 1),
         "proposal_latency_ms": proposal_latency(trials, strategies),
         "job_wait_while_budget_left_ms": job_waits(merged["job_wait"], trials),
     }
@@ -410,10 +221,6 @@ def bench(kind: str, args: argparse.Namespace, baseline: dict[str, Any]) -> dict
 
 
 def main() -> None:
-    if len(sys.argv) > 1 and sys.argv[1] == "--agent-pool":
-        endpoint, out, stop_file, execution_s, *names = sys.argv[2:]
-        agent_pool(endpoint, names, Path(out), Path(stop_file), float(execution_s))
-        return
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--db", choices=["sqlite", "postgres", "both"], default="both")
     parser.add_argument("--agents", type=int, default=50)
