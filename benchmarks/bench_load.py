@@ -53,6 +53,7 @@ import argparse
 import json
 import os
 import platform
+import shutil
 import tempfile
 import time
 from datetime import UTC, datetime
@@ -244,6 +245,10 @@ def main() -> None:
     parser.add_argument("--profile-out", type=Path, default=Path("out/bench_load"),
                         help="folder for the --py-spy profiles")
     args = parser.parse_args()
+    if args.execution_seconds < 0:
+        parser.error("--execution-seconds must be >= 0")
+    if args.py_spy is not None and shutil.which(args.py_spy) is None:
+        parser.error(f"--py-spy: no executable {args.py_spy!r}")
     kinds = ["sqlite", "postgres"] if args.db == "both" else [args.db]
     if args.group_commit is not None:
         os.environ["APETUNE_DISPATCH_GROUP_COMMIT"] = str(args.group_commit)  # the server's env
