@@ -392,7 +392,8 @@ def run_load(fleet: Fleet, cids: list[int], agents: int, processes: int,
     ``profile``: a sampling profile of the server during the load phase
     (:func:`sampling_profile`)."""
     names = [f"load-{i}" for i in range(agents)]
-    groups = [names[k::processes] for k in range(processes)]
+    # No pool without agents (fewer agents than processes): a pool needs at least one name.
+    groups = [g for g in (names[k::processes] for k in range(processes)) if g]
     stop_file = fleet.workdir / "stop"
     outs = [fleet.workdir / f"pool-{k}.json" for k in range(len(groups))]
     wait_for(lambda: all(fleet.status(c)["progress"]["trials_queued"] > 0 for c in cids), 60,
@@ -431,7 +432,7 @@ USAGE = ("usage: python -m service.loadtest --agent-pool ENDPOINT OUT STOP_FILE 
 def main() -> None:
     """``python -m service.loadtest --agent-pool ENDPOINT OUT STOP_FILE EXECUTION_SECONDS
     NAME...`` (started by :func:`run_load`)."""
-    if len(sys.argv) < 6 or sys.argv[1] != "--agent-pool":
+    if len(sys.argv) < 7 or sys.argv[1] != "--agent-pool":  # at least one NAME
         sys.exit(USAGE)
     endpoint, out, stop_file, execution_s, *names = sys.argv[2:]
     try:
