@@ -551,7 +551,9 @@ def test_server_killed_in_the_middle_of_a_group_commit_loses_nothing_acknowledge
     assert stored == {(int(first.trial_id), 0)}, "a batch was committed in part"
     fleet.start_server()
     fleet.start_agent("fast", "--robot", "trivial")
-    fleet.wait_completed(cid, timeout=90)
+    # robot-0..3 are gone and never declared a liveliness token, so nothing tells the restarted
+    # server they left: their 120 s leases end by expiry, then "fast" runs every trial.
+    fleet.wait_completed(cid, timeout=240)
     fleet.assert_exact(cid, budget=trials, per_trial=2)
     fleet.finish()
 
