@@ -121,7 +121,7 @@ class Runner:
         vel = cmd._checked(odometry, "planar", "odometry")
         if vel is None:  # the start pose only: an execution without observations
             return self._unobserved(bag)
-        return self.backend._score(vel, bag.truth if truth else None)
+        return self.backend._score(vel, bag.truth if truth else None, self.backend.akf)
 
     def _unobserved(self, bag: Bag) -> dict[str, float]:
         akf = self.backend.akf

@@ -196,6 +196,14 @@ class AdaptiveKalmanFilter:
         self._since_update = np.zeros(b, dtype=int)
         self._rows = np.arange(b)
         self._eye_n = np.eye(n)
+        self._eye_m = np.eye(m)
+        # Identity F and H (every built-in system) skip their products: x @ I and I @ P @ I are
+        # exactly x and P for finite values, so the numbers are bit for bit the same, and a
+        # B = 1 run (one execution on an agent) spends its time in numpy's per-call overhead.
+        self._f_eye = bool(np.array_equal(self.F, np.eye(n)))
+        self._h_eye = bool(m == n and np.array_equal(self.H, np.eye(n)))
+        self._capped = bool(np.isfinite(self._q_ceil).any())
+        self._r_floor = np.full(m, c.r_floor)
         #: the last update's innovation (B, m) and its covariance S (B, m, m), all rows
         self.last_innovation: np.ndarray | None = None
         self.last_innovation_cov: np.ndarray | None = None
@@ -207,14 +215,17 @@ class AdaptiveKalmanFilter:
     def predict(self) -> None:
         """One filter-clock step: ``x⁻ = F x``, ``P⁻ = F P Fᵀ + Q``."""
         F = self.F
-        self.x = self.x @ F.T
         Q = self.Q
         gap = self.config.gap_steps
         if gap is not None and self.adapting:
             silent = self._since_update >= gap
             if silent.any():
                 Q = np.where(silent[:, None, None], self._q_gap, Q)
-        self.P = F @ self.P @ F.T + Q
+        if self._f_eye:
+            self.P = self.P + Q
+        else:
+            self.x = self.x @ F.T
+            self.P = F @ self.P @ F.T + Q
         self._since_update += 1
 
     def update(self, z: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
@@ -224,18 +235,30 @@ class AdaptiveKalmanFilter:
         ``S = H P⁻ Hᵀ + R`` for each row, NaN where no observation was fused.
         """
         z = np.asarray(z, dtype=float).reshape(self.batch, self.m)
-        mask = np.ones(self.batch, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
-        if not mask.any():
-            return np.full(self.batch, np.nan)
+        if mask is None:
+            every = True
+        else:
+            mask = np.asarray(mask, dtype=bool)
+            if not mask.any():
+                return np.full(self.batch, np.nan)
+            every = bool(mask.all())
         H, R = self.H, self.R
         x_prior, P_prior = self.x, self.P
-        innov = z - x_prior @ H.T
-        S = H @ P_prior @ H.T + R
-        S_inv = np.linalg.inv(S)
-        K = P_prior @ H.T @ S_inv
+        if self._h_eye:
+            innov = z - x_prior
+            S = P_prior + R
+            S_inv = np.linalg.inv(S)
+            K = P_prior @ S_inv
+            IKH = self._eye_n - K
+        else:
+            innov = z - x_prior @ H.T
+            S = H @ P_prior @ H.T + R
+            S_inv = np.linalg.inv(S)
+            K = P_prior @ H.T @ S_inv
+            IKH = self._eye_n - K @ H
         x_post = x_prior + np.einsum("bij,bj->bi", K, innov)
-        IKH = self._eye_n - K @ H
-        P_post = IKH @ P_prior @ np.swapaxes(IKH, 1, 2) + K @ R @ np.swapaxes(K, 1, 2)
+        Kt = np.swapaxes(K, 1, 2)
+        P_post = IKH @ P_prior @ np.swapaxes(IKH, 1, 2) + K @ R @ Kt
         P_post = 0.5 * (P_post + np.swapaxes(P_post, 1, 2))
         _, logdet = np.linalg.slogdet(S)
         maha = np.einsum("bi,bij,bj->b", innov, S_inv, innov)
@@ -243,17 +266,23 @@ class AdaptiveKalmanFilter:
 
         # Kept for diagnostics (perception.diagnostics): references only, no extra work.
         self.last_innovation, self.last_innovation_cov = innov, S
-        m3 = mask[:, None, None]
+        resid = z - x_post if self._h_eye else z - x_post @ H.T
+        if every:  # the common case: no masking, no selection (same numbers, less overhead)
+            if self.adapting:
+                self._adapt(None, x_post - x_prior, innov, resid, P_prior, P_post, K)
+            self.x, self.P = x_post, P_post
+            self._since_update[:] = 0
+            return loglik
         if self.adapting:
-            self._adapt(mask, x_post - x_prior, innov, z - x_post @ H.T, P_prior, P_post, K)
+            self._adapt(mask, x_post - x_prior, innov, resid, P_prior, P_post, K)
         self.x = np.where(mask[:, None], x_post, x_prior)
-        self.P = np.where(m3, P_post, P_prior)
+        self.P = np.where(mask[:, None, None], P_post, P_prior)
         self._since_update = np.where(mask, 0, self._since_update)
         return np.where(mask, loglik, np.nan)
 
     def _adapt(
         self,
-        mask: np.ndarray,
+        mask: np.ndarray | None,
         dx: np.ndarray,
         innov: np.ndarray,
         resid: np.ndarray,
@@ -261,29 +290,39 @@ class AdaptiveKalmanFilter:
         P_post: np.ndarray,
         K: np.ndarray,
     ) -> None:
-        """Covariance matching on rows in ``mask``: Eq. 11 for Q (per step), R by ``r_method``."""
+        """Covariance matching on rows in ``mask`` (None: every row): Eq. 11 for Q (per step),
+        R by ``r_method``."""
         c = self.config
-        rows = self._rows[mask]
         H = self.H
-        steps = np.maximum(self._since_update[mask], 1)[:, None, None]
+        if mask is None:  # every row: views instead of copies, the same numbers
+            rows: np.ndarray | slice = slice(None)
+            at = self._rows
+            since = self._since_update
+        else:
+            rows = at = self._rows[mask]
+            dx, innov, resid = dx[mask], innov[mask], resid[mask]
+            P_prior, P_post, K = P_prior[rows], P_post[rows], K[rows]
+            since = self._since_update[mask]
+        steps = np.maximum(since, 1)[:, None, None]
         count = self._count[rows]
-        self._q_win[rows, count % c.window_q] = _outer(dx[mask]) / steps
+        self._q_win[at, count % c.window_q] = _outer(dx) / steps
         if c.r_method == "residual":
-            self._r_win[rows, count % c.window_r] = _outer(resid[mask])
+            self._r_win[at, count % c.window_r] = _outer(resid)
         elif c.r_method == "lag":
-            e = innov[mask]
+            e = innov
             first = count == 0
             e0, k0 = self._prev_innov[rows], self._prev_gain[rows]
             # E[(1 - K_j) e_j² - e_{j+1} e_j] = R whatever Q is (see the module docstring).
             sample = (1.0 - k0) * e0**2 - e * e0
             # The first update has no predecessor: innovation matching once.
-            p_diag = np.diagonal(P_prior[rows], axis1=1, axis2=2)
+            p_diag = np.diagonal(P_prior, axis1=1, axis2=2)
             sample = np.where(first[:, None], e**2 - p_diag, sample)
-            self._r_win[rows, count % c.window_r] = sample[:, :, None] * np.eye(self.m)
+            self._r_win[at, count % c.window_r] = sample[:, :, None] * self._eye_m
             self._prev_innov[rows] = e
-            self._prev_gain[rows] = np.diagonal(K[rows], axis1=1, axis2=2)
+            self._prev_gain[rows] = np.diagonal(K, axis1=1, axis2=2)
         else:
-            self._r_win[rows, count % c.window_r] = _outer(innov[mask]) - H @ P_prior[rows] @ H.T
+            hph = P_prior if self._h_eye else H @ P_prior @ H.T
+            self._r_win[at, count % c.window_r] = _outer(innov) - hph
         count = count + 1
         self._count[rows] = count
         nq = np.minimum(count, c.window_q)[:, None, None]
@@ -291,12 +330,12 @@ class AdaptiveKalmanFilter:
         q_new = self._q_win[rows].sum(axis=1) / nq
         r_new = self._r_win[rows].sum(axis=1) / nr
         if c.r_method == "residual":
-            r_new = r_new + H @ P_post[rows] @ H.T
-        q_new = _floor_cov(q_new, self._q_floor, c.diagonal)
-        if np.isfinite(self._q_ceil).any():
+            r_new = r_new + (P_post if self._h_eye else H @ P_post @ H.T)
+        q_new = _floor_cov(q_new, self._q_floor, c.diagonal, self._eye_n)
+        if self._capped:
             q_new = _cap_cov(q_new, self._q_ceil)
         self.Q[rows] = q_new
-        self.R[rows] = _floor_cov(r_new, np.full(self.m, c.r_floor), c.diagonal)
+        self.R[rows] = _floor_cov(r_new, self._r_floor, c.diagonal, self._eye_m)
 
     def step(self, z: np.ndarray | None) -> float:
         """Live use (B = 1): predict one clock step, fuse ``z`` (m,) if given; returns log-lik."""
@@ -359,10 +398,11 @@ def run_akf(
     ll = np.full((b, steps), np.nan)
     e = np.full((b, steps, akf.m), np.nan) if innovations else None
     S = np.full((b, steps, akf.m, akf.m), np.nan) if innovations else None
+    fused_any, fused_all = mask.any(axis=0), mask.all(axis=0)
     for k in range(steps):
         akf.predict()
-        if mask[:, k].any():
-            ll[:, k] = akf.update(obs[:, k], mask[:, k])
+        if fused_any[k]:
+            ll[:, k] = akf.update(obs[:, k], None if fused_all[k] else mask[:, k])
             if innovations:
                 fused = mask[:, k]
                 e[fused, k] = akf.last_innovation[fused]
@@ -381,11 +421,13 @@ def _outer(v: np.ndarray) -> np.ndarray:
     return v[:, :, None] * v[:, None, :]
 
 
-def _floor_cov(C: np.ndarray, floor: np.ndarray, diagonal: bool) -> np.ndarray:
-    """Keep covariances (B, k, k) positive definite: per-axis floor, diagonal or full."""
+def _floor_cov(C: np.ndarray, floor: np.ndarray, diagonal: bool,
+               eye: np.ndarray | None = None) -> np.ndarray:
+    """Keep covariances (B, k, k) positive definite: per-axis floor, diagonal or full
+    (``eye``: the k × k identity, when the caller keeps one)."""
     if diagonal:
         d = np.maximum(np.diagonal(C, axis1=1, axis2=2), floor)
-        return d[:, :, None] * np.eye(C.shape[1])
+        return d[:, :, None] * (np.eye(C.shape[1]) if eye is None else eye)
     C = 0.5 * (C + np.swapaxes(C, 1, 2))
     w, V = np.linalg.eigh(C)
     w = np.maximum(w, floor.min())
