@@ -326,25 +326,47 @@ class Dispatcher:
         log.warning("error reply %s: %s", code, message)
         return False, wire.encode(wire.error_reply(code, message))
 
+    def _decoded(self, decode: Callable[[bytes | None], Any], data: bytes | None
+                 ) -> tuple[Any, tuple[bool, bytes] | None]:
+        """``(message, None)``, or ``(None, error reply)`` for a payload the contract refuses."""
+        try:
+            return decode(data), None
+        except wire.ProtocolError as exc:
+            return None, self._fail(exc.code, exc.message)
+
+    def _guarded(self, op: str, who: object, call: Callable[[], Any], job_id: object = None
+                 ) -> tuple[Any, tuple[bool, bytes] | None]:
+        """``(call(), None)``, or ``(None, error reply)``: the one mapping of the engine's
+        exceptions to the wire's error codes (PROTOCOL.md §3.5), for pulls, reports and renewals.
+        Only ``unavailable`` and ``internal`` are retryable; a bug is logged with its traceback."""
+        try:
+            return call(), None
+        except self._unauthorized as exc:
+            return None, self._fail("unauthorized", str(exc))
+        except self._types.UnknownJob as exc:
+            return None, self._fail("unknown_job", str(exc) or f"unknown job {job_id}")
+        except ValueError as exc:  # InvalidReport: another trial's or agent's job, a bad index
+            return None, self._fail("invalid", str(exc))
+        except self._db_errors as exc:
+            log.warning("database error in %s: %s", op, exc)
+            return None, self._fail("unavailable", f"database unavailable: {type(exc).__name__}")
+        except Exception as exc:
+            log.exception("%s failed for %s", op, who)
+            return None, self._fail("internal", f"{op} failed: {type(exc).__name__}: {exc}")
+
     def _serve_pull(self, data: bytes | None) -> tuple[bool, bytes]:
         self.stats.pulls += 1
-        try:
-            request = wire.decode_job_request(data)
-        except wire.ProtocolError as exc:
-            return self._fail(exc.code, exc.message)
-        try:
+        request, refused = self._decoded(wire.decode_job_request, data)
+        if refused:
+            return refused
+
+        def pull() -> Any:
             self._engine.identity.check(request.agent, request.credential)
-            job = self._group.run(lambda: self._engine.pull_job(request))
-        except self._unauthorized as exc:
-            return self._fail("unauthorized", str(exc))
-        except ValueError as exc:
-            return self._fail("invalid", str(exc))
-        except self._db_errors as exc:
-            log.warning("database error in pull_job: %s", exc)
-            return self._fail("unavailable", f"database unavailable: {type(exc).__name__}")
-        except Exception as exc:
-            log.exception("pull_job failed for %s", request.agent)
-            return self._fail("internal", f"pull_job failed: {type(exc).__name__}: {exc}")
+            return self._group.run(lambda: self._engine.pull_job(request))
+
+        job, refused = self._guarded("pull_job", request.agent, pull)
+        if refused:
+            return refused
         events = self._events
         if events is not None:  # its first pull may come after its token: mark it online
             with contextlib.suppress(RuntimeError):
@@ -358,25 +380,18 @@ class Dispatcher:
 
     def _serve_report(self, data: bytes | None) -> tuple[bool, bytes]:
         self.stats.reports += 1
-        try:
-            result = wire.decode_execution_result(data)
-        except wire.ProtocolError as exc:
-            return self._fail(exc.code, exc.message)
-        try:
+        result, refused = self._decoded(wire.decode_execution_result, data)
+        if refused:
+            return refused
+
+        def report() -> Any:
             self._engine.identity.check(result.agent, result.credential)
-            ack = self._group.run(lambda: self._engine.report_execution(result))
-        except self._unauthorized as exc:
-            return self._fail("unauthorized", str(exc))
-        except self._types.UnknownJob as exc:
-            return self._fail("unknown_job", str(exc) or f"unknown job {result.job_id}")
-        except ValueError as exc:  # InvalidReport: another trial's or agent's job, bad index
-            return self._fail("invalid", str(exc))
-        except self._db_errors as exc:
-            log.warning("database error in report_execution: %s", exc)
-            return self._fail("unavailable", f"database unavailable: {type(exc).__name__}")
-        except Exception as exc:
-            log.exception("report_execution failed for %s/%s", result.trial_id, result.index)
-            return self._fail("internal", f"report_execution failed: {type(exc).__name__}: {exc}")
+            return self._group.run(lambda: self._engine.report_execution(result))
+
+        ack, refused = self._guarded("report_execution", f"{result.trial_id}/{result.index}",
+                                     report, result.job_id)
+        if refused:
+            return refused
         if ack.status == "duplicate":
             self.stats.duplicates += 1
         elif result.failure is not None:
@@ -387,25 +402,17 @@ class Dispatcher:
 
     def _serve_renew(self, data: bytes | None) -> tuple[bool, bytes]:
         self.stats.renewals += 1
-        try:
-            request = wire.decode_lease_renew(data)
-        except wire.ProtocolError as exc:
-            return self._fail(exc.code, exc.message)
-        try:
+        request, refused = self._decoded(wire.decode_lease_renew, data)
+        if refused:
+            return refused
+
+        def renew() -> Any:
             self._engine.identity.check(request.agent, request.credential)
-            state = self._engine.renew_lease(request)
-        except self._unauthorized as exc:
-            return self._fail("unauthorized", str(exc))
-        except self._types.UnknownJob as exc:
-            return self._fail("unknown_job", str(exc) or f"unknown job {request.job_id}")
-        except ValueError as exc:  # InvalidReport: another agent's job
-            return self._fail("invalid", str(exc))
-        except self._db_errors as exc:
-            log.warning("database error in renew_lease: %s", exc)
-            return self._fail("unavailable", f"database unavailable: {type(exc).__name__}")
-        except Exception as exc:
-            log.exception("renew_lease failed for %s", request.job_id)
-            return self._fail("internal", f"renew_lease failed: {type(exc).__name__}: {exc}")
+            return self._engine.renew_lease(request)
+
+        state, refused = self._guarded("renew_lease", request.job_id, renew, request.job_id)
+        if refused:
+            return refused
         return True, wire.encode(state)
 
     def _agent_event(self, name: str, alive: bool) -> None:
