@@ -444,6 +444,14 @@ def _paged_in_memory(request: Request, page: PageRequest, lst: str, rows: Sequen
     return paging.paged(dump(part), request, page, lst, last, len(rows))
 
 
+def _paged_by_id(request: Request, page: PageRequest, lst: str, rows: Sequence[Any],
+                 adapter: TypeAdapter[Any]) -> Response:
+    """One page of a trial's records in the order they arrived (their ids): failures and
+    conflicts."""
+    return _paged_in_memory(request, page, lst, sorted(rows, key=lambda r: r.id),
+                            lambda r: r.id, int, lambda part: _dump(adapter, part))
+
+
 def _best_params_response(eng: Engine, campaign_id: int, fmt: str, node: str | None) -> Response:
     """``GET /api/campaigns/{id}/best-params``: the file, or 422 for a bad node name."""
     try:
@@ -771,9 +779,8 @@ def create_app(
         """Failed attempts of a trial's executions (code, one-line reason, output tail), in
         the order they arrived; paged. A failed execution has no metrics and is not in
         /executions."""
-        rows = sorted(eng.list_failures(campaign_id, trial_id), key=lambda f: f.id)
-        return _paged_in_memory(request, page, "failures", rows, lambda f: f.id, int,
-                                lambda part: _dump(_FAILURES, part))
+        return _paged_by_id(request, page, "failures", eng.list_failures(campaign_id, trial_id),
+                            _FAILURES)
 
     @app.get("/api/campaigns/{campaign_id}/trials/{trial_id}/conflicts",
              response_model=list[ConflictOut], tags=["campaigns"], dependencies=reading,
@@ -783,9 +790,8 @@ def create_app(
     ) -> Response:
         """Second, different results reported for the trial's executions, in the order they
         arrived, with what the campaign's conflict policy did about each; paged."""
-        rows = sorted(eng.list_conflicts(campaign_id, trial_id), key=lambda x: x.id)
-        return _paged_in_memory(request, page, "conflicts", rows, lambda x: x.id, int,
-                                lambda part: _dump(_CONFLICTS, part))
+        return _paged_by_id(request, page, "conflicts",
+                            eng.list_conflicts(campaign_id, trial_id), _CONFLICTS)
 
     @app.post("/api/campaigns/{campaign_id}/validate", dependencies=mutating,
               response_model=ValidationOut, tags=["validation"],

@@ -385,8 +385,8 @@ def demo(
     seed: Annotated[int, typer.Option(help="seed of the APE campaign (SSE: seed + 1)")] = 0,
     replicates: Annotated[int, typer.Option(
         help="campaigns per side (seeds seed + 2i and seed + 2i + 1); the verdict rests on "
-        "all of them, separating tuning luck from validation noise (3 per side: 340 s "
-        "on 2 cores at load 4)", min=1, max=10)] = 1,
+        "all of them, separating tuning luck from validation noise; 1: one pair, whose "
+        "verdict can flip with the seed", min=1, max=10)] = 3,
     http: Annotated[
         str, typer.Option(help="HTTP address of the embedded server (port 0: any free one)")
     ] = "127.0.0.1:0",

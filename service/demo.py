@@ -6,7 +6,7 @@
 2. An embedded server (``service.server.EmbeddedServer``: HTTP + Zenoh + engine) starts on a
    SQLite database in ``./demo-data/`` (or ``--db``); the agents connect to it over Zenoh. The
    database and the agents' logs stay there, and the last line says so.
-3. Campaigns start at once through the REST API, ``replicates`` (default 1) per side: tuned by APE
+3. Campaigns start at once through the REST API, ``replicates`` (default 3) per side: tuned by APE
    (no ground truth used) and by SSE (ground truth), each with its own seed. When each
    finishes, its best θ is validated with M fresh executions on the agents
    (``POST /api/campaigns/{id}/validate``). The verdict rests on all of them
@@ -77,10 +77,9 @@ class DemoOptions:
     timeout: float = 900.0
     margin: float = 0.10
     #: campaigns per side (APE seeds seed, seed + 2, ...; SSE seed + 1, seed + 3, ...): the
-    #: verdict rests on all of them (``report.replicate_verdict``); 1: one campaign per side
-    #: 3 per side took 340 s on 2 cores at load 4 (2026-12-20): over the demo's 3-minute
-    #: budget, so one pair stays the default and ``--replicates 3`` asks for the replicates.
-    replicates: int = 1
+    #: verdict rests on all of them (``report.replicate_verdict``); 1: one campaign per side,
+    #: whose verdict flips with the seed (tuning luck is ~15x the validation noise here)
+    replicates: int = 3
 
 
 def free_port(host: str = "127.0.0.1") -> int:

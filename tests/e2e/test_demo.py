@@ -26,7 +26,7 @@ def test_demo_finishes_writes_the_report_and_prints_the_url(tmp_path: Path) -> N
     started = time.monotonic()
     proc = subprocess.run(
         [sys.executable, "-m", "service.cli", "demo", "--no-browser", "--out", str(out)],
-        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=240,
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=420,
         stdin=subprocess.DEVNULL,
     )
     seconds = time.monotonic() - started
@@ -40,10 +40,11 @@ def test_demo_finishes_writes_the_report_and_prints_the_url(tmp_path: Path) -> N
     url = re.search(r"http://127\.0\.0\.1:\d+/compare\?a=(\d+)&b=(\d+)", proc.stderr)
     assert url, proc.stderr[-2000:]
     assert "http://" not in proc.stdout, proc.stdout
-    assert re.search(r"Verdict: .*(better than|as good as|worse than|Inconclusive)",
-                     proc.stdout), proc.stdout
-    # One pair by default (``--replicates N`` for more): the verdict says it rests on one run.
-    assert "(m/s)² + (rad/s)²" in proc.stdout and "one campaign per side" in proc.stdout
+    flat = " ".join(proc.stdout.split())
+    assert re.search(r"Verdict: .*(better than|as good as|worse than|No difference beyond "
+                     r"tuning luck)", flat), proc.stdout
+    # Three campaigns per side by default: the verdict says what it rests on.
+    assert "(m/s)² + (rad/s)²" in flat and "rests on 3 campaigns per side" in flat, flat
     assert f"report written to {out}" in " ".join(proc.stdout.split())
     assert "stopped the agents and the server" in proc.stderr
     data = tmp_path / "demo-data"
@@ -55,7 +56,7 @@ def test_demo_finishes_writes_the_report_and_prints_the_url(tmp_path: Path) -> N
     assert re.search(r'class="verdict v-(better|as_good|worse|inconclusive)"', html)
     assert not re.search(r"<script[^>]+src=", html), "the report loads a script from elsewhere"
     assert "24 / 24" in html  # the first pair used its whole budget
-    assert 'data-testid="replicate-verdict"' not in html and "one campaign per side" in html
+    assert 'data-testid="replicate-verdict"' in html and "one run per side" in html
     assert html.count('data-testid="a.val-mean"') == 1
     # Last, so that a slow run on a shared machine still checks everything above.
     assert seconds < 180, f"the demo took {seconds:.0f} s"
