@@ -16,7 +16,6 @@ import argparse
 import json
 import os
 import platform
-import socket
 import statistics
 import tempfile
 import time
@@ -29,6 +28,7 @@ import zenoh
 
 from robot_agent.contract import messages as wire
 from robot_agent.contract.zenoh_config import zenoh_config
+from service.demo import free_port
 from service.dispatch import Dispatcher
 from service.engine import Engine
 from service.settings import Settings
@@ -38,12 +38,6 @@ from service.storage.testing import temporary_schema
 POSTGRES_URL = os.environ.get(
     "APETUNE_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
 CAPS = wire.Capabilities(systems=["sim"], contexts={"sim": ["DN"]})
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @contextmanager

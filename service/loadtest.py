@@ -26,7 +26,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -46,6 +45,7 @@ from sqlalchemy import create_engine, text
 from robot_agent.backends import TrivialBackend
 from robot_agent.contract import messages as wire
 from robot_agent.contract.zenoh_config import zenoh_config
+from service.demo import free_port
 from service.storage.testing import temporary_schema
 
 #: Executions per trial of the load's campaigns.
@@ -54,12 +54,6 @@ REPO = Path(__file__).resolve().parents[1]
 POSTGRES_URL = os.environ.get(
     "APETUNE_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test"
 )
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def wait_for(predicate: Callable[[], Any], timeout: float, what: str, poll: float = 0.05) -> Any:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -67,7 +61,7 @@ def wait_for(predicate: Callable[[], Any], timeout: float, what: str, poll: floa
         if value:
             return value
         time.sleep(poll)
-    raise RuntimeError(f"timed out waiting for {what}")
+    raise RuntimeError(f"timed out after {timeout} s waiting for {what}")
 
 
 def percentiles(samples: list[float]) -> dict[str, float]:

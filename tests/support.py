@@ -10,6 +10,7 @@ from datetime import UTC, datetime
 from typing import Any
 
 from robot_agent.contract.messages import Capabilities, ExecutionResult, JobRequest, Metrics
+from service.demo import free_port  # noqa: F401  (one copy, re-exported for the tests)
 
 
 @dataclass(frozen=True)

@@ -16,13 +16,12 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -35,6 +34,7 @@ from sqlalchemy import create_engine, text
 
 from robot_agent.contract import messages as wire
 from robot_agent.contract.zenoh_config import zenoh_config
+from service.loadtest import free_port, wait_for
 from service.storage.testing import temporary_schema
 
 pytestmark = pytest.mark.slow
@@ -43,22 +43,6 @@ REPO = Path(__file__).resolve().parents[2]
 POSTGRES_URL = os.environ.get(
     "APETUNE_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test"
 )
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(predicate: Callable[[], Any], timeout: float, what: str, poll: float = 0.05) -> Any:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(poll)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 @dataclass

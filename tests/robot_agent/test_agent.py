@@ -10,7 +10,6 @@ from __future__ import annotations
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -32,15 +31,9 @@ from service.dispatch import Dispatcher
 from service.engine import Engine, job_seed
 from service.settings import Settings
 from service.storage import NewCampaign, SqlStore
-from tests.support import wait_for
+from tests.support import free_port, wait_for
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def options(port: int, **over: object) -> AgentOptions:

@@ -8,7 +8,6 @@ agent in any language would, and check the database behind it.
 from __future__ import annotations
 
 import json
-import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -25,16 +24,10 @@ from service.dispatch import Dispatcher
 from service.engine import Engine
 from service.settings import Settings
 from service.storage import SqlStore
-from tests.support import wait_for
+from tests.support import free_port, wait_for
 
 CAPS = wire.Capabilities(systems=["sim"], contexts={"sim": ["DN"]}, has_ground_truth=True)
 METRICS = wire.Metrics(sse=0.1, ape=0.01, sol=100.0, aol=1.0, n_obs=100)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def client_session(port: int, config_file: Path | None = None) -> zenoh.Session:

@@ -6,7 +6,6 @@ execution runs. Real Zenoh over loopback, real subprocesses, SQLite and PostgreS
 from __future__ import annotations
 
 import json
-import socket
 import sys
 import textwrap
 import threading
@@ -29,19 +28,13 @@ from service.settings import Settings
 from service.storage import SqlStore
 from tests.service.test_dispatch import ask, client_session, pull
 from tests.service.test_hostile_agents import report_obj
-from tests.support import wait_for
+from tests.support import free_port, wait_for
 from tuner.registry import SYSTEMS, FilterSettings, SystemSpec
 
 PY = sys.executable
 CAPS = wire.Capabilities(systems=["sim"], contexts={"sim": ["*"]}, has_ground_truth=True)
 T0 = datetime(2026, 12, 20, 12, 0, tzinfo=UTC)
 METRICS = {"sse": 0.03, "ape": 0.029, "sol": 120.0, "aol": 1.2, "n_obs": 100}
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def failure_obj(job: wire.Job, **failure: Any) -> dict[str, Any]:

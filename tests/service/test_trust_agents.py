@@ -10,7 +10,6 @@ trust verdict on the campaign and compare pages are checked here too.
 from __future__ import annotations
 
 import json
-import socket
 import threading
 import warnings
 from collections.abc import Callable, Iterator
@@ -29,7 +28,7 @@ from service.dispatch import Dispatcher
 from service.engine import CampaignSpec, Engine, job_seed
 from service.settings import Settings
 from service.storage import NewCampaign, SqlStore
-from tests.support import Robot, execution_result, seen, wait_for
+from tests.support import Robot, execution_result, free_port, seen, wait_for
 from tuner import trust
 from tuner.campaign import Campaign
 
@@ -39,12 +38,6 @@ with warnings.catch_warnings():
 
 pytestmark = pytest.mark.filterwarnings("ignore:Using `httpx` with `starlette.testclient`")
 RunExecution = Callable[..., dict[str, float]]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture
