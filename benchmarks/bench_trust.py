@@ -1,7 +1,8 @@
 """Does the trust verdict find the trials where APE misleads? Evaluated against ground truth.
 
     python benchmarks/bench_trust.py [--vo-trials 12] [--vo-executions 2] [--lo-trials 40]
-                                     [--cache FILE] [--json FILE] [--variance-high X]
+                                     [--studies sim,lo,vo] [--cache FILE] [--json FILE]
+                                     [--variance-high X]
 
 Studies (seed 0), each with both filter presets (``default``, ``paper``) on the same data:
 
@@ -20,7 +21,10 @@ motion-capture reference, ``perception.mocap``), and its diagnostics aggregated
 filter APE is the expected SSE, so the scale needs no calibration; the report also gives the
 count with the ratios divided by the study's median). Reported: precision and recall of
 "may mislead" against that label, pooled over all studies and per study; τ_APE (against exact
-SSE) over the trials judged sound against all trials; the rank by exact SSE of APE's first
+SSE) over the trials judged sound against all trials, beside two references: τ over the
+trials left when as many trials are removed from the bottom by exact SSE (what removing bad
+trials costs τ in itself), and τ over all trials of the ranking a ``drop_untrusted`` campaign
+acts on (sound trials by APE, flagged ones below them); the rank by exact SSE of APE's first
 trial, among all trials and among the sound ones; the motion-capture reference's floor and
 how many VO/LO trials sit within 2× of it. Dropped trials (an execution without observations)
 are left out, as in a study. ``--cache`` keeps the per-trial rows (JSON) so that the report
@@ -142,6 +146,14 @@ def labels(rows: list[dict], calibrate: bool = False) -> np.ndarray:
     return (ratio > MISLEAD_FACTOR) | (ratio < 1.0 / MISLEAD_FACTOR)
 
 
+def _tau_without_worst(sse: np.ndarray, ape: np.ndarray, k: int) -> float:
+    """τ_APE over the trials left when the ``k`` worst by exact SSE are removed."""
+    if k == 0:
+        return analysis.kendall_tau(sse, ape)
+    keep = np.argsort(sse, kind="stable")[: len(sse) - k]
+    return analysis.kendall_tau(sse[keep], ape[keep]) if len(keep) > 1 else float("nan")
+
+
 def evaluate(studies: dict[str, list[dict]], rule: TrustRule) -> dict:
     pooled_tp = pooled_fp = pooled_fn = 0
     report = {}
@@ -170,6 +182,12 @@ def evaluate(studies: dict[str, list[dict]], rule: TrustRule) -> dict:
             "tau_all": analysis.kendall_tau(sse, ape),
             "tau_sound": analysis.kendall_tau(sse[sound], ape[sound]) if sound.sum() > 1
             else float("nan"),
+            # The ranking a campaign with drop_untrusted acts on: sound trials by APE, every
+            # flagged trial below them (tied), over all trials.
+            "tau_tuner": analysis.kendall_tau(sse, np.where(sound, ape, 2.0 * ape.max() + 1.0)),
+            # The same number of trials removed from the bottom by exact SSE: how much τ falls
+            # by removing bad trials at all (range restriction), against which τ_sound is read.
+            "tau_without_worst": _tau_without_worst(sse, ape, int(flag.sum())),
             "ape_pick_rank": q_all["ape"]["rank"],
             "sol_pick_rank": q_all["sol"]["rank"],
             "aol_pick_rank": q_all["aol"]["rank"],
@@ -189,7 +207,8 @@ def evaluate(studies: dict[str, list[dict]], rule: TrustRule) -> dict:
 
 def collect(args: argparse.Namespace) -> dict[str, list[dict]]:
     studies: dict[str, list[dict]] = {}
-    for model in ("DN", "DNR", "DNRC"):
+    kinds = set(args.studies.split(","))
+    for model in ("DN", "DNR", "DNRC") if "sim" in kinds else ():
         for preset in PRESETS:
             start = time.perf_counter()
             studies[f"sim/{model}/{preset}"] = sim_study(model, preset)
@@ -197,8 +216,10 @@ def collect(args: argparse.Namespace) -> dict[str, list[dict]]:
     for ctx, trials, executions in (("clear", args.lo_trials, 3), ("clutter", args.lo_trials, 3),
                                     ("carpet", args.vo_trials, args.vo_executions),
                                     ("concrete", args.vo_trials, args.vo_executions)):
-        start = time.perf_counter()
         kind = "lo" if ctx in ("clear", "clutter") else "vo"
+        if kind not in kinds:
+            continue
+        start = time.perf_counter()
         for preset, rows in odometry_studies(ctx, trials, executions).items():
             studies[f"{kind}/{ctx}/{preset}"] = rows
         print(f"{kind}/{ctx}: {time.perf_counter() - start:.0f} s", flush=True)
@@ -210,6 +231,7 @@ def main() -> None:
     ap.add_argument("--vo-trials", type=int, default=12)
     ap.add_argument("--vo-executions", type=int, default=2)
     ap.add_argument("--lo-trials", type=int, default=40)
+    ap.add_argument("--studies", default="sim,lo,vo", help="which kinds of study to run")
     ap.add_argument("--cache", type=Path, default=None, help="per-trial rows: read or write")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--variance-high", type=float, default=TrustRule().variance_high,
@@ -224,12 +246,14 @@ def main() -> None:
             args.cache.write_text(json.dumps(studies))
     result = evaluate(studies, TrustRule(variance_high=args.variance_high))
     print("| study | trials | APE misleads | flagged | TP / FP / FN | τ APE all | τ APE sound"
-          " | APE pick rank (sound) | SOL / AOL pick rank | ref floor, at floor |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          " | τ without as many worst | τ as drop_untrusted ranks | APE pick rank (sound) |"
+          " SOL / AOL pick rank | ref floor, at floor |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name, e in result["studies"].items():
         floor = (f"{e['ref_floor']:.1e}, {e['at_floor']}" if "ref_floor" in e else "–")
         print(f"| {name} | {e['trials']} | {e['misleads']} | {e['flagged']} | {e['tp']} / "
               f"{e['fp']} / {e['fn']} | {e['tau_all']:.3f} | {e['tau_sound']:.3f} | "
+              f"{e['tau_without_worst']:.3f} | {e['tau_tuner']:.3f} | "
               f"{e['ape_pick_rank']:.0f} ({e['ape_pick_rank_sound']:.0f}) | "
               f"{e['sol_pick_rank']:.0f} / {e['aol_pick_rank']:.0f} | {floor} |")
     print(f"pooled: precision {result['precision']:.3f}, recall {result['recall']:.3f}")
