@@ -56,8 +56,8 @@ class DemoError(RuntimeError):
 @dataclass
 class DemoOptions:
     """Sizes: 3 campaigns per side of 24 trials × 5 executions and 30 validation executions
-    each, 900 executions in all. The single-pair demo (300 executions) took 22-27 s on 2
-    quiet cores (docs/BENCHMARKS.md); three times its work is about 80 s at that rate."""
+    each, 900 executions in all: 103-113 s on 2 quiet cores, the same verdict in 10 runs of 10
+    (benchmarks/bench_demo.py, docs/BENCHMARKS.md); one pair per side took 53 s."""
 
     db_url: str | None = None
     #: the database (unless ``db_url``) and the agents' logs; kept after the demo
