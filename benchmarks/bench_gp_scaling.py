@@ -57,7 +57,11 @@ VALIDATE_EXECUTIONS = 50
 PROPOSAL_EXECUTIONS = 20
 OBJECTIVE = "ape"
 EXACT: dict[str, Any] = {"local_threshold": None}
-ARMS: tuple[tuple[str, dict[str, Any]], ...] = (("local", {}), ("exact", EXACT))
+#: "local" is the default strategy (its local model as configured today); "bounds" and
+#: "neighbours" force one trust region each (``gp_bo.LOCAL_REGIONS``); "exact" never goes local.
+ARMS: tuple[tuple[str, dict[str, Any]], ...] = (
+    ("local", {}), ("bounds", {"local_region": "bounds"}),
+    ("neighbours", {"local_region": "neighbours"}), ("exact", EXACT))
 SHORT_PROFILE = MotionProfile(stationary_s=0.5, forward_distance=0.5, turn_angle=math.pi / 2)
 
 def log(message: str) -> None:
@@ -173,20 +177,25 @@ def _unit(job: tuple[str, int, int, int]) -> dict[str, Any]:
 
 
 def summarise(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Per model: medians over seeds of each arm's best and proposals, and of local / exact."""
+    """Per model: medians over seeds of each arm's best and proposals, and of arm / exact."""
     rows = []
+    names = [n for n, _ in ARMS]
     for model in [*MODELS, "Hartmann-6"]:
         mine = [r for r in runs if r["model"] == model]
         for what in ("best", "proposals"):
             if not mine:
                 continue
-            loc = [r[f"{what}_local"] for r in mine]
             ex = [r[f"{what}_exact"] for r in mine]
-            row = {"model": model, "what": what, "seeds": len(mine),
-                   "local": statistics.median(loc), "exact": statistics.median(ex),
-                   "local_wins": sum(a <= b for a, b in zip(loc, ex, strict=True))}
-            if model != "Hartmann-6":  # SSE > 0: a ratio means something
-                row["ratio"] = statistics.median(a / b for a, b in zip(loc, ex, strict=True))
+            row: dict[str, Any] = {"model": model, "what": what, "seeds": len(mine)}
+            for name in names:
+                vals = [r[f"{what}_{name}"] for r in mine]
+                row[name] = statistics.median(vals)
+                if name == "exact":
+                    continue
+                row[f"{name}_wins"] = sum(a <= b for a, b in zip(vals, ex, strict=True))
+                if model != "Hartmann-6":  # SSE > 0: a ratio means something
+                    row[f"{name}_ratio"] = statistics.median(
+                        a / b for a, b in zip(vals, ex, strict=True))
             rows.append(row)
     return rows
 
@@ -211,12 +220,15 @@ def markdown(lat: list[dict[str, Any]], qual: list[dict[str, Any]], repeats: int
                   f"APE ({VALIDATE_EXECUTIONS} executions) and median SSE of the arm's own "
                   f"proposals ({PROPOSAL_EXECUTIONS} executions each); Hartmann-6: best value "
                   "and median value of the proposals. Medians over seeds:", "",
-                  "| model | what | seeds | local | exact | local / exact | local ≤ exact |",
-                  "|---|---|---|---|---|---|---|"]
+                  "| model | what | seeds | " + " | ".join(n for n, _ in ARMS) + " | "
+                  + " | ".join(f"{n} / exact, ≤ exact" for n, _ in ARMS if n != "exact") + " |",
+                  "|---|---|---|" + "---|" * (2 * len(ARMS) - 1)]
         for r in qual:
-            ratio = f"{r['ratio']:.3f}" if "ratio" in r else "–"
-            lines.append(f"| {r['model']} | {r['what']} | {r['seeds']} | {r['local']:.4g} | "
-                         f"{r['exact']:.4g} | {ratio} | {r['local_wins']}/{r['seeds']} |")
+            cells = [f"{r[n]:.4g}" for n, _ in ARMS]
+            cells += [(f"{r[n + '_ratio']:.3f}" if n + "_ratio" in r else "–")
+                      + f", {r[n + '_wins']}/{r['seeds']}" for n, _ in ARMS if n != "exact"]
+            lines.append(f"| {r['model']} | {r['what']} | {r['seeds']} | " + " | ".join(cells)
+                         + " |")
     return "\n".join(lines) + "\n"
 
 

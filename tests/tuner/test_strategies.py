@@ -319,7 +319,7 @@ def test_gp_bo_local_threshold_keeps_the_exact_path_below_it() -> None:
     assert not np.array_equal(*above)  # 21 told: the local model takes over
 
 
-def test_gp_bo_local_proposals_stay_in_the_trust_region() -> None:
+def test_gp_bo_bounds_proposals_stay_in_the_bounding_box() -> None:
     from tuner.strategies.gp_bo import LOCAL_MARGIN, _local_subset, _to_unit
 
     history = _uniform_history(4, 60)
@@ -336,9 +336,37 @@ def test_gp_bo_local_proposals_stay_in_the_trust_region() -> None:
     width = u.max(axis=0) - u.min(axis=0)
     np.testing.assert_allclose(lo, np.clip(u.min(axis=0) - LOCAL_MARGIN * width, 0, 1))
     np.testing.assert_allclose(hi, np.clip(u.max(axis=0) + LOCAL_MARGIN * width, 0, 1))
-    s = rebuild("gp-bo", 4, history, **LOCAL)
+    s = rebuild("gp-bo", 4, history, local_region="bounds", **LOCAL)
     for theta in s.ask(3):
         assert np.all(_to_unit(theta) >= lo - 1e-12) and np.all(_to_unit(theta) <= hi + 1e-12)
+
+
+def test_gp_bo_neighbour_region_is_a_cube_on_the_incumbent() -> None:
+    from tuner.strategies.gp_bo import LOCAL_HALF_WIDTH, _neighbour_region, _to_unit
+
+    history = _uniform_history(5, 60)
+    x = np.array([t for t, _ in history])
+    y = np.array([v for _, v in history])
+    order = canonical_order(x, y)
+    x, y = x[order], y[order]
+    u = _to_unit(x)
+    lo, hi = _neighbour_region(u, y, 2 * DIM)
+    best = u[np.argmin(y)]
+    half = np.sort(np.linalg.norm(u - best, axis=1))[2 * DIM]  # index 0 is the incumbent
+    assert half > LOCAL_HALF_WIDTH[1]  # 60 points spread over 6-D: the largest cube
+    half = LOCAL_HALF_WIDTH[1]
+    np.testing.assert_allclose(lo, np.clip(best - half, 0, 1))
+    np.testing.assert_allclose(hi, np.clip(best + half, 0, 1))
+    # Told points gathered on the incumbent shrink it to the smallest half side.
+    tight = np.vstack([u, best + 1e-6 * np.arange(1, 20)[:, None]])
+    lo2, hi2 = _neighbour_region(tight, np.concatenate([y, np.full(19, y.max())]), 2 * DIM)
+    np.testing.assert_allclose(hi2 - lo2, np.minimum(best + LOCAL_HALF_WIDTH[0], 1)
+                               - np.maximum(best - LOCAL_HALF_WIDTH[0], 0))
+    s = rebuild("gp-bo", 5, history, local_region="neighbours", **LOCAL)
+    for theta in s.ask(3):
+        assert np.all(_to_unit(theta) >= lo - 1e-12) and np.all(_to_unit(theta) <= hi + 1e-12)
+    with pytest.raises(ValueError, match="local_region"):
+        make_strategy("gp-bo", 0, local_region="box")
 
 
 def test_gp_bo_default_local_model_at_1000_told_points() -> None:

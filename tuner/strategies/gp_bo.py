@@ -29,8 +29,8 @@ Phases, each a pure function of (seed, options, told pairs, pending points):
    ``ask(n)`` is n successive single asks, each seeing the previous ones as pending, which is
    what ``Optimizer.ask(n_points=n, strategy="cl_min")`` does, minus its per-point refits.
 4. Local model, once more than ``local_threshold`` (150) points are told: phase 3 on the
-   ``local_size`` (100) told points nearest the incumbent only, searched inside their bounding
-   box (see "Scaling" below). At or below the threshold nothing of phase 3 changes.
+   ``local_size`` (100) told points nearest the incumbent only, searched inside a cube around
+   the incumbent (see "Scaling" below). At or below the threshold nothing of phase 3 changes.
 
 Three changes to skopt's defaults, all generic (the same settings for every objective, system
 and model; nothing here knows where an optimum is) and all measured (see "Evidence" below):
@@ -120,12 +120,21 @@ std of the 10,000 candidates costs O(10^4 n^2). A proposal took 0.18 s at 50 tol
   the multiset of told pairs and rebuilds stay exact;
 - hyperparameters fitted (MAP, as above) on those points only, and the proposal GP
   conditioned on them plus every pending point (constant liar, as above);
-- candidates and L-BFGS confined to the points' bounding box widened by ``LOCAL_MARGIN`` of
-  its width on each side: a trust region around the incumbent, as in TuRBO (Eriksson et al.,
-  "Scalable global optimization via local Bayesian optimization", NeurIPS 2019). Without
-  it the local GP would take explored but discarded regions for unexplored ones (it has
-  forgotten them) and send EI there. TuRBO sizes its region from counters of successes and
-  failures, which depend on the order of tells; here the size comes from the data.
+- candidates and L-BFGS confined to a trust region around the incumbent, as in TuRBO
+  (Eriksson et al., "Scalable global optimization via local Bayesian optimization", NeurIPS
+  2019): by default (``local_region="neighbours"``) the cube centred on the incumbent whose
+  half side is its distance to the ``2 · dim``-th nearest told point (0.01 to 0.5 on
+  [0, 1]^dim). Without a region the local GP would take explored but discarded regions for
+  unexplored ones (it has forgotten them) and send EI there. TuRBO sizes its region from
+  counters of successes and failures, which depend on the order of tells; here the size
+  comes from the data: the region shrinks as the told points gather around the incumbent.
+  The first version (``local_region="bounds"``: the 100 points' bounding box widened by
+  ``LOCAL_MARGIN``) spans most of [0, 1]^6 at 270 told points, and its proposals sampled
+  7-65x worse than the exact model's. At 300 trials (DN and DNR+C × 3 seeds, common random
+  numbers) the cube's proposals sampled 0.12-1.0x the exact model's median SSE, and its best
+  trial validated at a median 0.35x (DN) and 1.0x (DNR+C) the exact model's SSE, worse on
+  one of the six runs (DNR+C seed 1: 3.3x; the box: 6.2x there) (docs/BENCHMARKS.md,
+  "gp-bo at 1,000 trials").
 
 The cost is then that of a 100-point fit whatever n (bounded, plus O(n) bookkeeping).
 Rejected: refitting the hyperparameters only every j tells needs "the points told by the
@@ -137,8 +146,7 @@ bench_gp_scaling.py, rebuild + ask, CPU seconds, median of 3): 0.23 s at 300 and
 points, against 1.1 s and 15.2 s exact; ask() alone at load 1 took 0.12 s at 1,000 with 100
 local points and 0.22 s with 150. Below the threshold the code is unchanged: bench_tuning
 (--quick) gave identical histories, choices and validation SSE for all 36 campaigns.
-Quality above the threshold is measured by the same benchmark (docs/BENCHMARKS.md); so far
-on one simulator seed only (DN, 300 trials: the same best trial as the exact model).
+Quality above the threshold is measured by the same benchmark (docs/BENCHMARKS.md).
 """
 
 from __future__ import annotations
@@ -184,7 +192,16 @@ LOCAL_SIZE: int = 100
 """Told points nearest the incumbent that the local model is fitted to."""
 
 LOCAL_MARGIN: float = 0.1
-"""The trust region is the local points' bounding box widened by this fraction of its width."""
+"""``local_region="bounds"``: the trust region is the local points' bounding box widened by
+this fraction of its width."""
+
+LOCAL_REGIONS: tuple[str, ...] = ("bounds", "neighbours")
+"""How the local model's trust region is drawn: ``bounds``, the local points' bounding box
+(widened by ``LOCAL_MARGIN``); ``neighbours``, a cube centred on the incumbent whose half side
+is its distance to the ``2 · dim``-th nearest told point (within ``LOCAL_HALF_WIDTH``)."""
+
+LOCAL_HALF_WIDTH: tuple[float, float] = (0.01, 0.5)
+"""``local_region="neighbours"``: smallest and largest half side of the cube, on [0, 1]^dim."""
 
 LENGTH_SCALE_PRIOR: tuple[float, float] = (0.5, 1.0)
 """Log-normal prior of each length scale on [0, 1]^dim: (median, sd of the natural log)."""
@@ -211,7 +228,8 @@ class GPBOStrategy(Strategy):
     optimiser starts at 1, as skopt's does). ``xi`` / ``kappa`` are EI/PI's and LCB's
     exploration parameters (skopt's defaults), in units of the (normalised) model values.
     Above ``local_threshold`` told points (None: never) the proposal fits and searches a local
-    model of the ``local_size`` told points nearest the incumbent (module docstring, phase 4).
+    model of the ``local_size`` told points nearest the incumbent, inside the trust region
+    ``local_region`` (``LOCAL_REGIONS``; module docstring, phase 4 and "Scaling").
     """
 
     name = "gp-bo"
@@ -236,6 +254,7 @@ class GPBOStrategy(Strategy):
         kappa: float = 1.96,
         local_threshold: int | None = LOCAL_THRESHOLD,
         local_size: int = LOCAL_SIZE,
+        local_region: str = "neighbours",
     ) -> None:
         super().__init__(seed=seed, dim=dim)
         _check_int("n_initial_points", n_initial_points, 0)
@@ -250,6 +269,7 @@ class GPBOStrategy(Strategy):
         _check_choice("acq_optimizer", acq_optimizer, ACQ_OPTIMIZERS)
         _check_choice("prior_mean", prior_mean, PRIOR_MEANS)
         _check_choice("y_transform", y_transform, Y_TRANSFORMS)
+        _check_choice("local_region", local_region, LOCAL_REGIONS)
         self.n_initial_points = n_initial_points
         self.initial_point_generator = initial_point_generator
         self.acq_func = acq_func
@@ -265,6 +285,7 @@ class GPBOStrategy(Strategy):
         self.kappa = _check_nonneg("kappa", kappa)
         self.local_threshold = local_threshold
         self.local_size = local_size
+        self.local_region = local_region
         self._design = self._make_design()
         self._kernel_cache: tuple[int, Any] | None = None
         self._noise_x = np.zeros((0, dim))
@@ -427,7 +448,10 @@ class GPBOStrategy(Strategy):
         var_gp = None if noise is None else noise * self._transform_slope(told_y, y) ** 2
         region = None
         if self.local_threshold is not None and n_told > self.local_threshold:
-            keep, region = _local_subset(_to_unit(told_x), y, self.local_size)
+            unit = _to_unit(told_x)
+            keep, region = _local_subset(unit, y, self.local_size)
+            if self.local_region == "neighbours":
+                region = _neighbour_region(unit, y, 2 * self.dim)
             told_x, y = told_x[keep], y[keep]
             var_gp = None if var_gp is None else var_gp[keep]
         kernel = self._fixed_kernel(told_x, y, n_told, var_gp)
@@ -509,6 +533,23 @@ def _local_subset(
     lo, hi = unit_x[keep].min(axis=0), unit_x[keep].max(axis=0)
     pad = LOCAL_MARGIN * (hi - lo)
     return keep, (np.clip(lo - pad, 0.0, 1.0), np.clip(hi + pad, 0.0, 1.0))
+
+
+def _neighbour_region(unit_x: np.ndarray, y: np.ndarray, k: int
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """``local_region="neighbours"``: the cube ``(lo, hi)`` centred on the incumbent (the
+    lowest ``y``, the first on a tie) with half side its Euclidean distance to the ``k``-th
+    nearest other told point, within ``LOCAL_HALF_WIDTH``, clipped to [0, 1]^dim.
+
+    Unlike the bounding box of the 100 nearest points, which in 6-D spans most of the space
+    whatever the campaign has learnt, this region shrinks as the told points gather around
+    the incumbent (the data's own measure of convergence, so no success/failure counters that
+    depend on the order of tells, as TuRBO's side length does).
+    """
+    best = unit_x[int(np.argmin(y))]
+    dist = np.sort(np.sqrt(np.sum((unit_x - best) ** 2, axis=1)))
+    half = float(np.clip(dist[min(k, len(dist) - 1)], *LOCAL_HALF_WIDTH))
+    return np.clip(best - half, 0.0, 1.0), np.clip(best + half, 0.0, 1.0)
 
 
 @functools.lru_cache(maxsize=256)
