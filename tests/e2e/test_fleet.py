@@ -514,9 +514,13 @@ def test_server_killed_in_the_middle_of_a_group_commit_loses_nothing_acknowledge
         wait_for(lambda: blocked_by(held[0]) == 1, 90, "the first batch to wait for its row lock")
         send(mid_a, names[1])
         send(mid_b, names[2])
-        time.sleep(3.0)  # both queued behind batch 1 (one batch at a time here)
+        # Both queued behind batch 1 (one batch at a time here). The server cannot be asked
+        # whether a report has reached its queue, so these are waits; 3 s each was once too
+        # short with three other CPU-bound processes on the 2 cores (the third report then
+        # made a batch of its own, which waits for its lock before writing anything).
+        time.sleep(6.0)
         send(last, names[3])
-        time.sleep(3.0)
+        time.sleep(6.0)
         held[0].rollback()  # batch 1 commits; batch 2 writes two reports, waits on the third
         wait_for(lambda: blocked_by(held[1], wrote=True) == 1, 90,
                  "the second batch to stop halfway, after writing")
