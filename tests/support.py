@@ -4,10 +4,13 @@ execution results as an agent sends them, and polling."""
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Any
+
+from sqlalchemy import event
 
 from robot_agent.contract.messages import Capabilities, ExecutionResult, JobRequest, Metrics
 from service.demo import free_port  # noqa: F401  (one copy, re-exported for the tests)
@@ -62,3 +65,22 @@ def wait_for(predicate: Callable[[], Any], timeout: float = 15.0, step: float = 
 def seen(robot: Robot) -> tuple[str, Capabilities]:
     """``Engine.agent_seen``'s arguments for ``robot``: its name and capabilities."""
     return robot.name, robot.capabilities
+
+
+@contextmanager
+def sql_statements(store: Any) -> Iterator[list[str]]:
+    """The SQL statements ``store`` (a ``SqlStore``) sends while the block runs, on both of its
+    engines (for "statements do not grow" tests, not timings)."""
+    seen: list[str] = []
+
+    def count(conn: Any, cursor: Any, statement: str, *args: Any) -> None:
+        seen.append(statement)
+
+    engines = {id(e): e for e in (store.db.engine, store.db._write_engine)}.values()
+    for e in engines:
+        event.listen(e, "before_cursor_execute", count)
+    try:
+        yield seen
+    finally:
+        for e in engines:
+            event.remove(e, "before_cursor_execute", count)

@@ -14,20 +14,19 @@ import json
 import re
 import warnings
 from collections.abc import Iterator
-from contextlib import contextmanager
 from typing import Any
 
 import pytest
 from hypothesis import HealthCheck, given
 from hypothesis import settings as hsettings
 from hypothesis import strategies as st
-from sqlalchemy import event
 
 from robot_agent.contract.messages import Capabilities
 from service import paging
 from service.api import create_app
 from service.engine import Engine
 from service.storage import WILDCARD, NewCampaign, SqlStore
+from tests.support import sql_statements
 from tuner.registry import SYSTEMS
 
 with warnings.catch_warnings():
@@ -254,23 +253,6 @@ def test_overview_and_index_page_page_alike(client: TestClient, engine: Engine) 
         assert r.status_code == 400 and r.headers["content-type"].startswith("text/html"), bad
 
 
-@contextmanager
-def _statements(store: SqlStore) -> Iterator[list[str]]:
-    seen: list[str] = []
-
-    def count(conn: Any, cursor: Any, statement: str, *args: Any) -> None:
-        seen.append(statement)
-
-    engines = {id(e): e for e in (store.db.engine, store.db._write_engine)}.values()
-    for e in engines:
-        event.listen(e, "before_cursor_execute", count)
-    try:
-        yield seen
-    finally:
-        for e in engines:
-            event.remove(e, "before_cursor_execute", count)
-
-
 def test_an_overview_call_costs_the_same_statements_at_6_and_36_campaigns(
     client: TestClient, engine: Engine
 ) -> None:
@@ -290,11 +272,11 @@ def test_an_overview_call_costs_the_same_statements_at_6_and_36_campaigns(
                 store.record_execution(lease.job_id, lease.trial_id, i, METRICS, "gt")
 
     def cost() -> tuple[int, int]:
-        with _statements(store) as api:
+        with sql_statements(store) as api:
             r = client.get("/api/overview?limit=5")
         assert r.status_code == 200 and len(r.json()["campaigns"]) == 5
         assert any(c["validation"] for c in r.json()["campaigns"])
-        with _statements(store) as page:
+        with sql_statements(store) as page:
             assert client.get("/?limit=5").status_code == 200
         return len(api), len(page)
 

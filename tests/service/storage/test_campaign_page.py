@@ -4,16 +4,15 @@ number of statements however many campaigns are stored."""
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from datetime import timedelta
 
 import pytest
-from sqlalchemy import event
 
 from robot_agent.contract.messages import Capabilities
 from service.storage import WILDCARD, NewCampaign, SqlStore
 from service.storage.tables import utcnow
+from tests.support import sql_statements
 
 ANY_SIM = Capabilities(systems=["sim"], contexts={"sim": (WILDCARD,)}, has_ground_truth=True)
 
@@ -151,24 +150,6 @@ def test_overview_adds_the_latest_validation_and_the_newest_ids(
     assert plain.newest == {} and all(s.validation is None for s in plain.items)
 
 
-@contextmanager
-def _statements(store: SqlStore) -> Iterator[list[str]]:
-    """The SQL statements the store sends while the block runs (both of its engines)."""
-    seen: list[str] = []
-
-    def count(conn, cursor, statement, *args) -> None:
-        seen.append(statement)
-
-    engines = {id(e): e for e in (store.db.engine, store.db._write_engine)}.values()
-    for e in engines:
-        event.listen(e, "before_cursor_execute", count)
-    try:
-        yield seen
-    finally:
-        for e in engines:
-            event.remove(e, "before_cursor_execute", count)
-
-
 def test_statements_do_not_grow_with_the_campaigns(
     store: SqlStore, campaign: Callable[..., int]
 ) -> None:
@@ -182,7 +163,7 @@ def test_statements_do_not_grow_with_the_campaigns(
                 _validate(store, cid, 2, [0.3, 0.4])
 
     def cost(after_newest: bool) -> int:
-        with _statements(store) as seen:
+        with sql_statements(store) as seen:
             page = store.campaign_page(5, newest_first=after_newest, overview=True)
         assert len(page.items) == 5 and any(s.validation for s in page.items)
         return len(seen)
