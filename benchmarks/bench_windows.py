@@ -1,16 +1,21 @@
-"""Filter windows chosen from the data against the fixed W_Q = W_R = 20.
+"""Filter windows and acceleration bounds chosen from the data against the fixed filter.
 
     python benchmarks/bench_windows.py [--models DN,DNR,DNRC] [--lo clear,clutter]
+                                       [--vo carpet,concrete] [--vo-trials 24]
                                        [--alpha 0.01] [--pilot-only]
 
-Per study: ``tuner.windows.choose_windows`` picks W from (10, 20, 40) by the pooled AOL of
-5 pilot trials × 4 executions drawn with their own seed (100, not the study's; no ground
-truth used), then the study runs with the chosen and with the fixed windows on the same
-executions: sim models the full protocol (seed 0), LO contexts 40 trials × 3 executions
-(seed 0). Prints the candidates' AOL (nats), the choice, and τ_APE (against mean SSE) with
-both. ``--alpha``: the choice falls back to W = 20 unless the pilot's per-execution AOL
-gain is significant (``tuner.windows``, paired one-sided t-test, Bonferroni); the p-values
-are printed. ``--pilot-only``: the choice and its evidence only, no study.
+Per study: ``tuner.windows.choose_filter`` picks W_Q = W_R from (10, 20, 40), then the scale
+of the declared acceleration bound from (0.5, 1, 2, 4), each by the pooled AOL of 5 pilot
+trials × 4 executions drawn with their own seed (100, not the study's; no ground truth
+used), behind the evidence gate (``--alpha``, default 0.01: a candidate replaces the default
+only when its per-execution AOL gain is significant in a paired one-sided t-test, Bonferroni;
+``--alpha none`` takes the raw maximum). Then the study runs with the chosen and with the
+fixed filter on the same executions: sim models the full protocol (seed 0), LO contexts 40
+trials × 3 executions, VO contexts ``--vo-trials`` trials × 2 executions (seed 0). The VO/LO
+pipelines run once per (execution, θ) for all filter variants (``MemoBackend``), so only the
+filter is repeated. Prints the candidates' AOL (nats), p-values, the choice, and τ_APE
+(against the exact-velocity SSE) and the exact-SSE rank of APE's first trial with both.
+``--pilot-only``: the choice and its evidence only, no study.
 """
 
 from __future__ import annotations
@@ -21,50 +26,65 @@ from dataclasses import replace
 
 import numpy as np
 
-from perception.akf import AKFConfig
+from perception.odometry import MemoBackend
 from tuner import analysis
 from tuner.registry import make_system
 from tuner.study import run_study
 from tuner.systems import SimSystem
-from tuner.windows import choose_windows
+from tuner.windows import choose_filter
 
 
-def tau_ape(system, **protocol) -> float:
+def ranking(system, **protocol) -> tuple[float, int]:
+    """τ_APE against SSE over the kept trials, and the SSE rank (1 = best) of APE's first."""
     tm = run_study(system, seed=0, **protocol).trials
     keep = ~tm.dropped
-    return analysis.kendall_tau(tm.sse[keep], tm.ape[keep])
+    sse, ape = tm.sse[keep], tm.ape[keep]
+    return analysis.kendall_tau(sse, ape), int((sse < sse[np.argmin(ape)]).sum()) + 1
+
+
+def _fmt(d: dict, digits: int = 3) -> str:
+    return " / ".join(f"{d[c]:.{digits}g}" if digits < 3 else f"{d[c]:.3f}" for c in sorted(d))
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--models", default="DN,DNR,DNRC")
     ap.add_argument("--lo", default="clear,clutter")
-    ap.add_argument("--alpha", type=float, default=None)
+    ap.add_argument("--vo", default="carpet,concrete")
+    ap.add_argument("--vo-trials", type=int, default=24)
+    ap.add_argument("--alpha", default="0.01", help="the evidence gate's level, or 'none'")
     ap.add_argument("--pilot-only", action="store_true")
     args = ap.parse_args()
+    alpha = None if args.alpha == "none" else float(args.alpha)
     start = time.perf_counter()
     pilot = np.random.default_rng(100).uniform(-1, 1, (5, 6))
     studies = [(f"sim/{m}", SimSystem(model=m), {}) for m in args.models.split(",") if m]
     studies += [(f"lo/{c}", make_system("lo", c),
                  {"trials": 40, "local_trials": 0, "executions": 3})
                 for c in args.lo.split(",") if c]
-    print("| study | AOL at W = 10 / 20 / 40 (nats) | p of the gain over 20 (10 / 40) | chosen W"
-          " | τ APE fixed 20 | τ APE chosen |")
-    print("|---|---|---|---|---|---|")
+    studies += [(f"vo/{c}", make_system("vo", c),
+                 {"trials": args.vo_trials, "local_trials": 0, "executions": 2})
+                for c in args.vo.split(",") if c]
+    print("| study | AOL at W = 10 / 20 / 40 (nats) | p (10 / 40) | W | AOL at bound ×0.5 / 1"
+          " / 2 / 4 (nats) | p (×0.5 / 2 / 4) | bound | τ APE fixed | τ APE chosen"
+          " | APE's first, SSE rank, fixed / chosen |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for name, system, protocol in studies:
-        p_values: dict[int, float] = {}
-        w, scores = choose_windows(system, pilot, 4, seed=100, alpha=args.alpha,
-                                   p_values=p_values)
-        ps = " / ".join(f"{p_values[c]:.2g}" for c in sorted(p_values)) or "–"
+        t0 = time.perf_counter()
+        if hasattr(system, "backend"):
+            system = replace(system, backend=MemoBackend(system.backend))
+        choice = choose_filter(system, pilot, 4, seed=100, alpha=alpha)
+        row = (f"| {name} | {_fmt(choice.window_aol)} | {_fmt(choice.window_p, 2) or '–'} | "
+               f"{choice.window} | {_fmt(choice.accel_aol)} | {_fmt(choice.accel_p, 2) or '–'}"
+               f" | ×{choice.accel_scale:g}")
         if args.pilot_only:
-            aol = " / ".join(f"{scores[c]:.3f}" for c in sorted(scores))
-            print(f"| {name} | {aol} | {ps} | {w} | – | – |", flush=True)
+            print(f"{row} | – | – | – |", flush=True)
             continue
-        fixed = tau_ape(system, **protocol)
-        chosen = fixed if w == 20 else tau_ape(
-            replace(system, akf=AKFConfig(window_q=w, window_r=w)), **protocol)
-        aol = " / ".join(f"{scores[c]:.3f}" for c in sorted(scores))
-        print(f"| {name} | {aol} | {ps} | {w} | {fixed:.3f} | {chosen:.3f} |", flush=True)
+        fixed, fixed_rank = ranking(system, **protocol)
+        chosen, chosen_rank = (fixed, fixed_rank) if choice.akf == system.akf else ranking(
+            replace(system, akf=choice.akf), **protocol)
+        print(f"{row} | {fixed:.3f} | {chosen:.3f} | {fixed_rank} / {chosen_rank} |"
+              f" ({time.perf_counter() - t0:.0f} s)", flush=True)
     print(f"({time.perf_counter() - start:.0f} s)")
 
 

@@ -41,6 +41,31 @@ class OdometryBackend(Protocol):
         ...
 
 
+class MemoBackend:
+    """A backend whose observations are kept per (recording, parameters): the pipeline does
+    not depend on the filter, so filter variants (presets, windows, bounds) of the same
+    executions pay for the pipeline once. Keyed by the recording object (held here, so its
+    id is not reused) and the parameters' values; memory grows with what was asked."""
+
+    def __init__(self, backend: OdometryBackend) -> None:
+        self.inner = backend.inner if isinstance(backend, MemoBackend) else backend
+        self.kind, self.context, self.space = backend.kind, backend.context, backend.space
+        self._memo: dict[tuple[int, tuple[tuple[str, float], ...]],
+                         tuple[Recording, tuple[np.ndarray, np.ndarray]]] = {}
+
+    def record(self, rng: np.random.Generator, profile: MotionProfile) -> Recording:
+        return self.inner.record(rng, profile)
+
+    def observe(
+        self, recording: Recording, params: dict[str, int | float]
+    ) -> tuple[np.ndarray, np.ndarray]:
+        key = (id(recording), tuple(sorted((k, float(v)) for k, v in params.items())))
+        hit = self._memo.get(key)
+        if hit is None:
+            hit = self._memo[key] = (recording, self.inner.observe(recording, params))
+        return hit[1]
+
+
 def observations_on_clock(
     times: np.ndarray, values: np.ndarray, t: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:

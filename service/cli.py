@@ -99,6 +99,29 @@ def _system(system: str, model: str | None, context: str | None,
     return spec.make(chosen, **options)
 
 
+PILOT_SEED_OFFSET = 100
+"""The filter pilot's seed is the run's + this: its executions are not the study's."""
+
+
+def _chosen_filter(sys_: Any, choose: bool, seed: int) -> tuple[Any, dict[str, Any] | None]:
+    """``--choose-filter``: ``sys_`` with the windows and acceleration bound that a pilot's
+    likelihood chose (``tuner.windows.choose_filter``; no ground truth), said in one line."""
+    if not choose:
+        return sys_, None
+    from dataclasses import replace
+
+    from tuner.windows import PILOT_EXECUTIONS, PILOT_TRIALS, choose_filter
+
+    if not hasattr(sys_, "akf"):
+        raise ValueError(f"--choose-filter: {sys_.name} runs no filter of this product's")
+    console = Console()
+    with console.status(f"choosing the filter from a pilot of {PILOT_TRIALS} θ × "
+                        f"{PILOT_EXECUTIONS} executions"):
+        choice = choose_filter(sys_, seed=seed + PILOT_SEED_OFFSET)
+    console.print(choice.describe())
+    return replace(sys_, akf=choice.akf), choice.as_dict()
+
+
 def _write_json(path: Path, payload: Any) -> None:
     path.write_text(json.dumps(payload, indent=2, default=_json_default) + "\n")
 
@@ -133,6 +156,9 @@ RecordingsOpt = Annotated[
 ]
 AkfOpt = Annotated[str, typer.Option(help="filter preset: default (this product's) or paper "
                                          "(Eqs. 11-12 as printed)")]
+ChooseFilterOpt = Annotated[bool, typer.Option(
+    help="first choose the filter's windows and acceleration bound from a pilot of 5 θ × 4 "
+    "executions by their likelihood (no ground truth; kept unless the evidence is clear)")]
 TrajectoriesOpt = Annotated[
     Path | None,
     typer.Option(metavar="DIR", help="vo/lo: write the best trial's trajectories here as TUM "
@@ -174,6 +200,7 @@ def study(
     seed: int = 0,
     resamples: Annotated[int, typer.Option(help="bootstrap resamples per N")] = 100,
     akf: AkfOpt = "default",
+    choose_filter: ChooseFilterOpt = False,
     export_trajectories: TrajectoriesOpt = None,
 ) -> None:
     """Run the paper's protocol (Sec. IV-D) and its analyses (Sec. IV-E)."""
@@ -187,6 +214,7 @@ def study(
         sys_ = _system(system, model, context, recordings, akf)
         prepare_output(out, directory=True)
         trajectories = _trajectories_folder(sys_, export_trajectories)
+        sys_, chosen_filter = _chosen_filter(sys_, choose_filter, seed)
         total = trials + local_trials
         with progress_bar(f"study {sys_.label}", total) as update:
             result = run_study(
@@ -196,6 +224,7 @@ def study(
         summary = summarize(result, resamples=resamples,
                             ns=tuple(n for n in range(1, 10) if n <= max(executions, 1)))
         summary["akf"] = akf
+        summary["chosen_filter"] = chosen_filter
     with user_errors():
         _write_json(out / "summary.json", summary)
         _write_trials_csv(out / "trials.csv", result)
@@ -329,6 +358,7 @@ def tune(
     acquisition: Annotated[str | None, typer.Option(help="gp-bo: EI, gp_hedge or LCB")] = None,
     json_path: Annotated[Path | None, typer.Option("--json", help="write the result here")] = None,
     akf: AkfOpt = "default",
+    choose_filter: ChooseFilterOpt = False,
     drop_untrusted: Annotated[bool, typer.Option(
         help="treat a trial whose trust verdict says APE may mislead as dropped (it cannot "
         "be best)")] = False,
@@ -377,6 +407,7 @@ def tune(
         if json_path:
             prepare_output(json_path)
         trajectories = _trajectories_folder(sys_, export_trajectories)
+        sys_, chosen_filter = _chosen_filter(sys_, choose_filter, seed)
         start = time.perf_counter()
         with progress_bar(f"tune {sys_.label} by {obj.value}", budget) as update:
             campaign = tuning.run_campaign(
@@ -412,7 +443,7 @@ def tune(
         "best": {"theta": best.theta.tolist(), "params": sys_.space.to_physical(best.theta),
                  "objective": best.raw(obj), "metrics": dict(best.metrics)},
         "validation": check.as_dict() if check else None,
-        "warm_start": [t.tolist() for t in warm],
+        "warm_start": [t.tolist() for t in warm], "chosen_filter": chosen_filter,
         "trials_run": len(campaign.trials), "stopped": campaign.stopped,
         "baseline": None if base is None else {
             "theta": base.theta.tolist(), "params": sys_.space.to_physical(base.theta),

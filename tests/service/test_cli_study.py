@@ -139,3 +139,21 @@ def test_an_unknown_filter_preset_is_one_line(tmp_path: Path, command: str, valu
     line = _only_error(_run(command, "--model", "DN", "--akf", value, *target))
     assert "unknown AKF preset" in line
     assert not (tmp_path / "o").exists() and not (tmp_path / "o.json").exists()
+
+
+def test_study_chooses_its_filter_from_a_pilot_and_says_so(tmp_path: Path) -> None:
+    out = tmp_path / "chosen"
+    result = _run("study", "--system", "sim", "--model", "DNR", "--trials", "6",
+                  "--local-trials", "0", "--executions", "2", "--resamples", "2",
+                  "--choose-filter", "--out", str(out))
+    assert result.exit_code == 0, result.output
+    text = " ".join(result.output.split())
+    assert "filter chosen from the pilot's likelihood" in text and "×2" in text
+    chosen = json.loads((out / "summary.json").read_text())["chosen_filter"]
+    assert chosen["window"] == 20 and chosen["accel_scale"] == 2.0
+    assert chosen["max_accel"] == [4.0, 4.0, 8.0] and chosen["accel_p"]["2.0"] < 0.01
+    plain = tmp_path / "plain"
+    assert _run("study", "--system", "sim", "--model", "DNR", "--trials", "6",
+                "--local-trials", "0", "--executions", "2", "--resamples", "2",
+                "--out", str(plain)).exit_code == 0
+    assert json.loads((plain / "summary.json").read_text())["chosen_filter"] is None
