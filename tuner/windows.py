@@ -63,7 +63,8 @@ def choose_windows(
     (module doc) the best candidate must also beat ``default`` significantly, else
     ``default``; ``p_values`` (if given) receives each candidate's one-sided p-value."""
     base: AKFConfig = system.akf  # type: ignore[attr-defined]
-    return _choose(_pilot(system, executions, seed), pilot_thetas, executions, seed,
+    pilot, executions = _pilot(system, executions, seed)
+    return _choose(pilot, pilot_thetas, executions, seed,
                    lambda w: replace(base, window_q=int(w), window_r=int(w)),
                    [int(w) for w in candidates], int(default), alpha, p_values)
 
@@ -80,7 +81,8 @@ def choose_accel(
     """The scale of ``system.akf.max_accel`` with the highest pooled AOL (nats), as
     :func:`choose_windows` chooses a window; the reference of the gate is the scale 1 (the
     declared bound)."""
-    return _choose(_pilot(system, executions, seed), pilot_thetas, executions, seed,
+    pilot, executions = _pilot(system, executions, seed)
+    return _choose(pilot, pilot_thetas, executions, seed,
                    _accel_variant(system.akf),  # type: ignore[attr-defined]
                    [float(k) for k in candidates], 1.0, alpha, p_values)
 
@@ -133,7 +135,7 @@ def choose_filter(
     base: AKFConfig = system.akf  # type: ignore[attr-defined]
     # One pilot pool for both searches, and its pipeline run once per (execution, θ): only
     # the filter differs between the 3 + 4 runs.
-    pilot = _pilot(system, executions, seed, memo=True)
+    pilot, executions = _pilot(system, executions, seed, memo=True)
     wp: dict[int, float] = {}
     w, w_aol = _choose(pilot, pilot_thetas, executions, seed,
                        lambda c: replace(base, window_q=int(c), window_r=int(c)),
@@ -149,16 +151,22 @@ def _accel_variant(base: AKFConfig) -> Callable[[float], AKFConfig]:
     return lambda k: replace(base, max_accel=tuple(float(k) * a for a in base.max_accel))
 
 
-def _pilot(system: System, executions: int, seed: int, memo: bool = False) -> System:
-    """``system`` with a pilot pool of its own for replayed odometry (recorded with ``seed``,
-    shared by every candidate), so the caller's pool (the study's executions) is left as it
-    was; with ``memo`` the pipeline's observations are also kept (``MemoBackend``)."""
+def _pilot(system: System, executions: int, seed: int, memo: bool = False
+           ) -> tuple[System, int]:
+    """``system`` for the pilot and its executions per θ. Simulated odometry gets a pool of
+    its own (recorded with ``seed``, shared by every candidate), so the caller's pool (the
+    study's executions) is left as it was; logged recordings (``record=False``) are all the
+    data there is, so the pilot replays the first ``executions`` of them (fewer if fewer were
+    logged). With ``memo`` the pipeline's observations are kept (``MemoBackend``)."""
     if not hasattr(system, "ensure_recordings"):
-        return system
-    pilot = replace(system, recordings=None,  # type: ignore[type-var]
-                    **({"backend": MemoBackend(system.backend)} if memo else {}))  # type: ignore[attr-defined]
+        return system, executions
+    backend = {"backend": MemoBackend(system.backend)} if memo else {}  # type: ignore[attr-defined]
+    if not system.record:  # type: ignore[attr-defined]
+        logged = list(system.recordings)  # type: ignore[attr-defined]
+        return replace(system, recordings=logged, **backend), min(executions, len(logged))  # type: ignore[type-var]
+    pilot = replace(system, recordings=None, **backend)  # type: ignore[type-var]
     pilot.ensure_recordings(executions, np.random.default_rng(seed))  # type: ignore[attr-defined]
-    return pilot
+    return pilot, executions
 
 
 def _choose(

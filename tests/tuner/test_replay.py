@@ -113,3 +113,20 @@ def test_an_unwritable_trajectory_folder_fails_before_the_work(tmp_path: Path,
         lines = [ln for ln in result.output.splitlines() if ln.strip()]
         assert result.exit_code == 2, result.output
         assert lines == [lines[0]] and "cannot create" in lines[0] and "Traceback" not in lines[0]
+
+
+def test_study_chooses_the_filter_on_the_logs_themselves(tmp_path: Path, logs: Path) -> None:
+    """Logged drives are all the data there is: the pilot replays them (3 here, fewer than
+    its 4 executions), and the logs' folder is left as it was."""
+    out = tmp_path / "study"
+    before = sorted(p.name for p in logs.iterdir())
+    result = CliRunner().invoke(app, [
+        "study", "--system", "lo", "--recordings", str(logs), "--trials", "3",
+        "--local-trials", "0", "--executions", "2", "--resamples", "2", "--choose-filter",
+        "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    chosen = json.loads((out / "summary.json").read_text())["chosen_filter"]
+    assert chosen["window"] in (10, 20, 40) and chosen["accel_scale"] in (0.5, 1.0, 2.0, 4.0)
+    assert set(chosen["window_aol_nats"]) == {"10", "20", "40"}
+    assert "filter chosen from the pilot's likelihood" in " ".join(result.output.split())
+    assert sorted(p.name for p in logs.iterdir()) == before
