@@ -16,7 +16,6 @@ from typing import Any
 
 import httpx
 import pytest
-import zenoh
 
 from perception.params import ParamSpace, ParamSpec
 from robot_agent.agent import Agent, AgentOptions
@@ -26,7 +25,8 @@ from service.dispatch import Dispatcher
 from service.server import EmbeddedServer
 from service.settings import Settings
 from service.storage import SqlStore
-from tests.service.test_dispatch import ask, client_session, pull
+from tests.service import test_hostile_agents as hostile
+from tests.service.test_dispatch import ask
 from tests.service.test_hostile_agents import report_obj
 from tests.support import free_port, wait_for
 from tuner.registry import SYSTEMS, FilterSettings, SystemSpec
@@ -153,26 +153,9 @@ def test_a_lease_is_renewed_while_active(store: SqlStore, make_campaign) -> None
 # -- hostile failure messages over real Zenoh -------------------------------------------------
 
 
-@pytest.fixture
-def client(engine, settings) -> Iterator[zenoh.Session]:
-    port = free_port()
-    s = settings.model_copy(update={"zenoh_listen": [f"tcp/127.0.0.1:{port}"]})
-    with Dispatcher(engine, s):
-        session = client_session(port)
-        try:
-            yield session
-        finally:
-            session.close()
-
-
-@pytest.fixture
-def leased(client: zenoh.Session, store: SqlStore, make_campaign) -> wire.Job:
-    c = store.create_campaign(make_campaign(budget=1))
-    store.add_trials(c.id, [([0.1] * 6, {f"theta_{i}": 0.1 for i in range(1, 7)})])
-    kind, reply = pull(client)
-    assert kind == "ok" and reply.job is not None
-    return reply.job
-
+# The Zenoh client and a job it leased: the hostile-agent suite's fixtures, defined once there.
+client = hostile.client
+leased = hostile.leased
 
 HOSTILE = {
     "huge tail": lambda j: failure_obj(j, output_tail="x" * (wire.TAIL_BYTES + 1)),
