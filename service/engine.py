@@ -92,7 +92,8 @@ import math
 import threading
 import unicodedata
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from datetime import datetime
@@ -105,6 +106,7 @@ from perception.metrics import OPTIONAL_METRIC_NAMES, ExecutionMetrics
 from robot_agent.contract import messages as wire
 from robot_agent.contract.messages import Capabilities, ExecutionResult, JobRequest, ResultAck
 from service.identity import AgentIdentity
+from service.proposal_processes import proposal_pool
 from service.settings import Settings, get_settings
 from service.storage import (
     ACTIVE_STATUSES,
@@ -131,7 +133,14 @@ from service.storage import (
 )
 from service.storage.tables import utcnow
 from tuner import objectives
-from tuner.campaign import Campaign, StopRule, TrialRecord, warm_thetas
+from tuner.campaign import (
+    AskRequest,
+    Campaign,
+    StopRule,
+    TrialRecord,
+    ask_from_rows,
+    warm_thetas,
+)
 from tuner.executions import ExecutionPolicy
 from tuner.registry import BUILTIN, SYSTEMS
 from tuner.strategies import STRATEGY_NAMES
@@ -168,6 +177,10 @@ PRESENCE_REFRESH_SECONDS = 10.0
 PRESENCE_STALE_SECONDS = 3 * PRESENCE_REFRESH_SECONDS
 """An ``online`` not confirmed for this long is a dead server's: shown offline."""
 MAX_NAME = 200
+PROCESS_STRATEGIES = frozenset({"gp-bo"})
+"""Strategies asked in a worker process when the engine has some: a gp-bo proposal holds the
+GIL for 0.2-0.4 s (the GP fit and the acquisition search are Python-driven), so on threads ten
+campaigns' proposals share one core with every pull and report."""
 STEP_COALESCE_SECONDS = 0.05
 """How long a woken worker gathers further wake-ups before it steps (s)."""
 WARM_START_SIZE = 5
@@ -410,6 +423,11 @@ class CampaignViewPage:
 # -- the engine -----------------------------------------------------------------------------
 
 
+class TransientProposalError(RuntimeError):
+    """A proposal could not be computed for a reason that is not the tuner's (its worker
+    process died): the campaign is asked again at the next tick instead of failing."""
+
+
 class Engine:
     """Campaign orchestration over a :class:`Store` (module docstring).
 
@@ -432,6 +450,8 @@ class Engine:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._proposers: ThreadPoolExecutor | None = None
+        # worker processes for the GIL-bound fits (settings.engine_proposal_processes)
+        self._processes: ProcessPoolExecutor | None = None
         # campaigns with a proposal handed to a proposal thread and not finished yet
         self._proposing: set[int] = set()
         self._proposing_lock = threading.Lock()
@@ -451,6 +471,7 @@ class Engine:
         self._proposers = ThreadPoolExecutor(
             self.settings.engine_proposal_workers, thread_name_prefix="apetune-engine-propose"
         )
+        self._processes = self._new_processes()
         self._thread = threading.Thread(target=self._run, name="apetune-engine", daemon=True)
         self._thread.start()
 
@@ -469,8 +490,22 @@ class Engine:
             # Proposals not started are dropped (the next start recomputes them from the
             # store); an ask in progress finishes and stores its trials.
             proposers.shutdown(wait=True, cancel_futures=True)
+        processes, self._processes = self._processes, None
+        if processes is not None:
+            processes.shutdown(wait=True, cancel_futures=True)
         with self._proposing_lock:
             self._proposing.clear()
+
+    def _new_processes(self) -> ProcessPoolExecutor | None:
+        n = self.settings.proposal_processes()
+        return proposal_pool(n) if n else None
+
+    def _restart_processes(self, broken: ProcessPoolExecutor) -> None:
+        with self._proposing_lock:
+            if self._processes is not broken or self._proposers is None:
+                return  # another thread restarted it already, or the engine is stopping
+            self._processes = self._new_processes()
+        broken.shutdown(wait=False, cancel_futures=True)
 
     @property
     def running(self) -> bool:
@@ -591,6 +626,8 @@ class Engine:
             return
         try:
             proposals, eis, stopped = self._ask(c, done, in_flight, room)
+        except TransientProposalError:
+            return  # the next tick asks again
         except Exception as exc:
             # A tuner error is not transient: rebuilding from the same rows fails the same way.
             log.exception("tuner failed for campaign %s", c.id)
@@ -670,19 +707,10 @@ class Engine:
 
     def _plain_tuner(self, c: CampaignRow, done: list[TrialRow], in_flight: list[TrialRow]
                      ) -> Campaign:
+        """An adaptive campaign's tuner (its records carry every execution); fixed campaigns
+        are asked through :meth:`_ask_request` instead."""
         space = SYSTEMS.get(c.system).space
         policy = _policy(c)
-        if not policy.adaptive:
-            return Campaign.from_rows(
-                c.objective, c.strategy, c.seed, c.budget,
-                rows=[(t.theta, t.metrics, t.dropped) for t in done],
-                pending=[t.theta for t in in_flight],
-                dim=space.dim,
-                baseline=c.baseline,
-                warm_start=c.options.get("warm_start", ()),
-                drop_untrusted=bool(c.options.get("drop_untrusted", False)),
-                **c.strategy_options,
-            )
         return Campaign(
             c.objective, c.strategy, c.seed, c.budget, space.dim,
             records=self._records(c, done), pending=[np.asarray(t.theta) for t in in_flight],
@@ -698,11 +726,47 @@ class Engine:
         # The one place a trial's θ becomes physical parameters: stored with the trial, sent
         # with every job, run by the agent as they are.
         space = SYSTEMS.get(c.system).space
-        tuner = self._tuner(c, done, in_flight)
-        thetas = tuner.ask(n)
-        eis = list(tuner.last_ei)
+        if _policy(c).adaptive:
+            tuner = self._tuner(c, done, in_flight)
+            thetas, eis, stopped = tuner.ask(n), list(tuner.last_ei), tuner.stopped
+        else:
+            thetas, eis, stopped = self._ask_rows(c, self._ask_request(c, done, in_flight, n))
         proposals = [([float(x) for x in theta], space.to_physical(theta)) for theta in thetas]
-        return proposals, eis, tuner.stopped
+        return proposals, eis, stopped
+
+    def _ask_request(self, c: CampaignRow, done: list[TrialRow], in_flight: list[TrialRow],
+                     n: int) -> AskRequest:
+        """A fixed-executions campaign's ask, as plain values (``tuner.campaign.AskRequest``)."""
+        stop = c.options.get("stop")
+        return AskRequest(
+            c.objective, c.strategy, c.seed, c.budget, SYSTEMS.get(c.system).space.dim,
+            rows=[(list(t.theta), dict(t.metrics), t.dropped) for t in done],
+            pending=[list(t.theta) for t in in_flight], n=n,
+            baseline=None if c.baseline is None else list(c.baseline),
+            warm_start=[list(w) for w in c.options.get("warm_start", ())],
+            drop_untrusted=bool(c.options.get("drop_untrusted", False)),
+            strategy_options=dict(c.strategy_options), stop=dict(stop) if stop else None,
+            # The rule's evidence: the EI stored with every trial, in the order it was asked.
+            ei_trace=[t.proposal_ei for t in sorted(done + in_flight, key=lambda t: t.seq)
+                      if t.proposal_ei is not None],
+        )
+
+    def _ask_rows(self, c: CampaignRow, req: AskRequest
+                  ) -> tuple[list[list[float]], list[float | None], str | None]:
+        """``ask_from_rows(req)``: in a worker process for the strategies whose fits hold the
+        GIL for a tenth of a second and more (``PROCESS_STRATEGIES``; the proposal threads
+        then only wait), else on this thread."""
+        pool = self._processes
+        if pool is None or c.strategy not in PROCESS_STRATEGIES:
+            return ask_from_rows(req)
+        try:
+            return pool.submit(ask_from_rows, req).result()
+        except BrokenProcessPool:
+            # A worker died (killed, out of memory): not the tuner's fault. A new pool serves
+            # the next tick; this campaign is asked again then, from the same rows.
+            log.warning("campaign %s: a proposal process died; restarting the pool", c.id)
+            self._restart_processes(pool)
+            raise TransientProposalError("a proposal process died") from None
 
     # -- agents and jobs (any thread) -------------------------------------------------------
 

@@ -114,6 +114,11 @@ class Settings(BaseSettings):
         description="threads computing campaigns' next trials (one campaign per thread at a "
         "time, so a slow GP fit delays no other campaign while threads are free)",
     )
+    engine_proposal_processes: int | None = Field(
+        default=None, ge=0, le=64,
+        description="worker processes for gp-bo proposals, whose fits hold the GIL (0: on the "
+        "proposal threads; default: one per CPU up to engine_proposal_workers, 0 on one CPU)",
+    )
 
     # -- limits on campaign specs ------------------------------------------------------------
     max_budget: int = Field(default=1000, ge=1)
@@ -160,6 +165,14 @@ class Settings(BaseSettings):
     @property
     def is_sqlite(self) -> bool:
         return self.database_url.startswith("sqlite")
+
+    def proposal_processes(self) -> int:
+        """``engine_proposal_processes``, its default resolved on this machine."""
+        if self.engine_proposal_processes is not None:
+            return self.engine_proposal_processes
+        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+            os.cpu_count() or 1)
+        return 0 if cpus < 2 else min(cpus, self.engine_proposal_workers)
 
 
 @lru_cache(maxsize=1)

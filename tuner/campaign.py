@@ -456,3 +456,42 @@ def warm_thetas(earlier: Sequence[Campaign], k: int = 5) -> list[np.ndarray]:
                 out.append(r[depth])
         depth += 1
     return out
+
+
+@dataclass(frozen=True)
+class AskRequest:
+    """Everything :func:`ask_from_rows` needs to rebuild a campaign from its stored rows and
+    ask it: plain values only, so that it can cross to a worker process (pickled)."""
+
+    objective: str
+    strategy: str
+    seed: int
+    budget: int
+    dim: int
+    #: completed trials in completion order: (θ, metrics, dropped)
+    rows: list[tuple[list[float], dict[str, float], bool]]
+    #: θ of the trials queued or leased
+    pending: list[list[float]]
+    n: int
+    baseline: list[float] | None = None
+    warm_start: list[list[float]] = field(default_factory=list)
+    drop_untrusted: bool = False
+    strategy_options: dict[str, Any] = field(default_factory=dict)
+    stop: dict[str, Any] | None = None
+    #: the EI stored with every trial, in the order it was asked (the stop rule's evidence)
+    ei_trace: list[float] = field(default_factory=list)
+
+
+def ask_from_rows(req: AskRequest) -> tuple[list[list[float]], list[float | None], str | None]:
+    """Up to ``req.n`` proposals (θ in [-1, 1]), the EI of each, and why the campaign stopped
+    (None: it did not). A pure function of the request: the same request gives the same
+    answer in this process or another."""
+    tuner = Campaign.from_rows(req.objective, req.strategy, req.seed, req.budget, req.rows,
+                               req.pending, dim=req.dim, baseline=req.baseline,
+                               warm_start=req.warm_start, drop_untrusted=req.drop_untrusted,
+                               **req.strategy_options)
+    if req.stop:
+        tuner.stop = StopRule.parse(req.stop)
+        tuner.ei_trace = list(req.ei_trace)
+    thetas = tuner.ask(req.n)
+    return [[float(x) for x in t] for t in thetas], list(tuner.last_ei), tuner.stopped

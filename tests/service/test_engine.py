@@ -571,3 +571,65 @@ def test_stop_rule_completes_a_campaign_early_and_says_why(
     # Restarting the engine on the same store does not reopen it.
     engine.step()
     assert engine.pull_job(sim_agent.request) is None
+
+
+def _worker_drive(engine: Engine, agent: Robot, run_execution: RunExecution,
+                  campaign_id: int, timeout: float = 120) -> None:
+    """An agent loop against an engine whose worker runs (proposals off this thread)."""
+    def done() -> bool:
+        job = engine.pull_job(agent.request)
+        if job is not None:
+            run_job(engine, job, agent.name, run_execution)
+        return engine.get_campaign(campaign_id).campaign.status in ("completed", "failed")
+
+    assert wait_for(done, timeout=timeout, step=0.02)
+
+
+def test_gp_bo_proposals_in_worker_processes_are_the_threads_proposals(
+    tmp_path, sim_agent: Robot, run_execution: RunExecution,
+) -> None:
+    """The same campaign asked in a worker process and on the proposal threads: the same θ,
+    trial for trial (the ask is a function of the stored rows only)."""
+    thetas = {}
+    for processes in (0, 1):
+        engine = Engine(SqlStore(f"sqlite:///{tmp_path / f'p{processes}.db'}"),
+                        Settings(engine_tick_seconds=0.05, engine_proposal_processes=processes))
+        cid = engine.create_campaign(spec(strategy="gp-bo", budget=7, executions_per_trial=1,
+                                          parallel_trials=1)).campaign.id
+        engine.start()
+        try:
+            assert (engine._processes is None) == (processes == 0)
+            _worker_drive(engine, sim_agent, run_execution, cid)
+        finally:
+            engine.stop()
+        assert engine.get_campaign(cid).campaign.status == "completed"
+        thetas[processes] = [t.theta for t in engine.list_trials(cid)]
+    assert len(thetas[1]) == 7 and thetas[1] == thetas[0]
+
+
+def test_a_proposal_process_that_dies_does_not_fail_the_campaign(
+    tmp_path, sim_agent: Robot, run_execution: RunExecution,
+) -> None:
+    """A worker killed (here with SIGKILL, as the kernel's OOM killer would) breaks the pool;
+    the engine starts a new one and the campaign goes on from the same rows."""
+    import os
+    import signal
+
+    engine = Engine(SqlStore(f"sqlite:///{tmp_path / 'kill.db'}"),
+                    Settings(engine_tick_seconds=0.05, engine_proposal_processes=1))
+    cid = engine.create_campaign(spec(strategy="gp-bo", budget=7, executions_per_trial=1,
+                                      parallel_trials=1)).campaign.id
+    engine.start()
+    try:
+        assert wait_for(lambda: len(engine.list_trials(cid)) == 1, timeout=60)
+        first = engine._processes
+        assert first is not None
+        for pid in list(first._processes):  # the pool's worker processes
+            os.kill(pid, signal.SIGKILL)
+        _worker_drive(engine, sim_agent, run_execution, cid)
+        assert engine._processes is not first  # a new pool serves the campaign
+    finally:
+        engine.stop()
+    view = engine.get_campaign(cid).campaign
+    assert view.status == "completed", view
+    assert len(engine.list_trials(cid)) == 7

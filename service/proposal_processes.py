@@ -1,0 +1,38 @@
+"""The engine's worker processes for GIL-bound proposals (``Engine._ask_rows``).
+
+A small module of its own because every worker imports it (spawned, it starts from a fresh
+interpreter): the workers need ``tuner`` and this, not the server's REST, storage and Zenoh
+stacks.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import threading
+import time
+from concurrent.futures import ProcessPoolExecutor
+
+#: How often a worker checks that its server is still there (s).
+PARENT_CHECK_SECONDS = 1.0
+
+
+def proposal_pool(workers: int) -> ProcessPoolExecutor:
+    """``workers`` spawned processes that exit when the process that made them is gone.
+
+    spawn, not fork: the server runs Zenoh's and the database's threads, which a forked
+    child would inherit in whatever state they were in. A worker blocked on its call queue
+    does not notice its parent dying (it holds both ends of that queue's pipe), so after a
+    kill -9 of the server it would live on, holding a GP's memory; each one watches its
+    parent instead."""
+    return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_exit_with_parent, initargs=(os.getpid(),))
+
+
+def _exit_with_parent(parent: int) -> None:
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(PARENT_CHECK_SECONDS)
+        os._exit(0)  # orphaned: no result could be delivered any more
+
+    threading.Thread(target=watch, name="apetune-parent-watch", daemon=True).start()
