@@ -124,9 +124,11 @@ def load(fleet: Fleet, args: argparse.Namespace) -> dict[str, Any]:
         strategies[cid] = strategy
     cids = list(strategies)
     kind = fleet.db_url.split(":")[0].split("+")[0]
-    # Completion polled 20 times a second, as when docs/BENCHMARKS.md's figures were taken.
+    # Completion is polled over REST (one status read per campaign per poll): at 0.05 s, as
+    # for the figures before 2026-12-20, the benchmark's own polling was ~20 % of the server's
+    # CPU under load, so the default is now the load test's 0.25 s.
     run = run_load(fleet, cids, args.agents, args.processes, args.timeout,
-                   execution_s=args.execution_seconds, poll=0.05, py_spy=args.py_spy,
+                   execution_s=args.execution_seconds, poll=args.poll, py_spy=args.py_spy,
                    profile=args.profile_out / f"{kind}-server.txt")
     merged = run.log
     slow = {c for c, name in strategies.items() if name != "random"}
@@ -233,6 +235,8 @@ def main() -> None:
     parser.add_argument("--store-trials", type=int, default=300,
                         help="trials of the store-alone run")
     parser.add_argument("--timeout", type=float, default=600, help="s for the load phase")
+    parser.add_argument("--poll", type=float, default=0.25,
+                        help="s between the completion checks (REST status reads)")
     parser.add_argument("--group-commit", type=int, default=None, metavar="N",
                         help="the server's dispatch_group_commit (1: each request its own "
                         "transaction, as before group commit)")
