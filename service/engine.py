@@ -33,8 +33,13 @@ if reports made more room meanwhile. So proposals are per campaign: at most one 
 each (two would see the same rows and propose the same θ), and a campaign whose GP fit takes
 seconds holds one thread while the others keep their queues full. The proposal is a function
 of the stored rows only, so the strategies' determinism (and a restart's exact resume) is as
-before. Threads rather than processes: strategies registered at run time (declared systems,
-tests) stay visible, and the fits spend most of their time in numpy/scipy outside the GIL.
+before. The threads orchestrate; the computing happens on them for every strategy but
+gp-bo (``PROCESS_STRATEGIES``), whose fits hold the GIL for 0.2-0.4 s each and are therefore
+sent, as one plain ``tuner.campaign.AskRequest``, to spawned worker processes
+(``settings.engine_proposal_processes``, ``service.proposal_processes``): ten campaigns'
+fits then use every core instead of sharing one with the pulls and reports. Strategies
+registered at run time (tests) stay on the threads, where they are visible; a worker that dies
+restarts the pool and the campaign is asked again at the next tick (``TransientProposalError``).
 If the tuner raises, the campaign is marked ``failed`` with the error; store errors (database
 briefly unreachable) are logged and retried at the next tick.
 
