@@ -108,11 +108,16 @@ def job_waits(waits: list[list[float]], trials: list[Any]) -> dict[str, Any]:
     last trial of all campaigns was queued: until then some campaign still had budget to
     propose, so a wait was the server's doing (afterwards there is nothing left to hand out)."""
     last_queued = max(as_utc(r[2]) for r in trials).timestamp()
-    counted = [w for end, w in waits if end <= last_queued]
+    counted = [(end, w) for end, w in waits if end <= last_queued]
     if len(counted) < 2:
         return {"n": len(counted)}
-    return {**percentiles(counted), "max": round(max(counted) * 1000, 1),
-            "over_1_s": sum(w > 1.0 for w in counted), "all_waits": len(waits)}
+    first = min(end - w for end, w in waits)
+    long = sorted((round(end - w - first, 1), round(w, 2)) for end, w in counted if w > 1.0)
+    return {**percentiles([w for _, w in counted]),
+            "max": round(max(w for _, w in counted) * 1000, 1),
+            "over_1_s": len(long), "all_waits": len(waits),
+            # when each long wait began (s after the first agent's) and how long it was (s)
+            "over_1_s_began_at_s_and_lasted_s": long[:50]}
 
 
 def load(fleet: Fleet, args: argparse.Namespace) -> dict[str, Any]:
