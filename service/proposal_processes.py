@@ -15,10 +15,15 @@ from concurrent.futures import ProcessPoolExecutor
 
 #: How often a worker checks that its server is still there (s).
 PARENT_CHECK_SECONDS = 1.0
+#: How much nicer than its server a worker runs: a fit is background work, and a pull or a
+#: report waiting for the CPU behind it (or behind a worker's start, importing scikit-learn for
+#: 2-3 CPU s) holds up an agent that has a job to run.
+NICENESS = 10
 
 
 def proposal_pool(workers: int) -> ProcessPoolExecutor:
-    """``workers`` spawned processes that exit when the process that made them is gone.
+    """``workers`` spawned processes, nicer than this one (``NICENESS``), that exit when the
+    process that made them is gone.
 
     spawn, not fork: the server runs Zenoh's and the database's threads, which a forked
     child would inherit in whatever state they were in. A worker blocked on its call queue
@@ -26,10 +31,13 @@ def proposal_pool(workers: int) -> ProcessPoolExecutor:
     kill -9 of the server it would live on, holding a GP's memory; each one watches its
     parent instead."""
     return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_exit_with_parent, initargs=(os.getpid(),))
+                               initializer=_start_worker, initargs=(os.getpid(),))
 
 
-def _exit_with_parent(parent: int) -> None:
+def _start_worker(parent: int) -> None:
+    """In each worker: lower its priority (``NICENESS``), and exit once ``parent`` is gone."""
+    os.nice(NICENESS)
+
     def watch() -> None:
         while os.getppid() == parent:
             time.sleep(PARENT_CHECK_SECONDS)

@@ -49,3 +49,14 @@ def test_workers_exit_when_the_server_is_killed() -> None:
         assert wait_for(lambda: not any(_alive(p) for p in workers), timeout=15), workers
     finally:
         parent.kill()
+
+
+def test_workers_run_nicer_than_their_server() -> None:
+    from service.proposal_processes import NICENESS, proposal_pool
+
+    pool = proposal_pool(1)
+    try:
+        child = pool.submit(os.getpriority, os.PRIO_PROCESS, 0).result(timeout=60)
+    finally:
+        pool.shutdown()
+    assert child == min(19, os.getpriority(os.PRIO_PROCESS, 0) + NICENESS)
