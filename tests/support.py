@@ -3,11 +3,13 @@ execution results as an agent sends them, and polling."""
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
+from pathlib import Path
 from typing import Any
 
 from sqlalchemy import event
@@ -84,3 +86,17 @@ def sql_statements(store: Any) -> Iterator[list[str]]:
     finally:
         for e in engines:
             event.remove(e, "before_cursor_execute", count)
+
+
+def process_alive(pid: int) -> bool:
+    """Whether process ``pid`` runs: a zombie (exited, not yet reaped) counts as gone; /proc
+    tells the state (after the last ')', since the command name may hold spaces)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"

@@ -33,6 +33,7 @@ from robot_agent.command import (
     ground_truth_source,
     to_yaml,
 )
+from tests.support import process_alive
 from tuner.registry import FilterSettings, SystemSpec
 
 PY = sys.executable
@@ -512,19 +513,6 @@ def test_killed_by_a_signal(tmp_path: Path) -> None:
     assert exc.code == "exit" and "SIGSEGV" in exc.reason
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    # a zombie is dead for our purposes; /proc tells the state
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
-
-
 def test_a_hanging_command_is_killed_with_its_whole_group(tmp_path: Path) -> None:
     pids = tmp_path / "pids"
     prog = script(tmp_path, "hang.py", f"""
@@ -544,9 +532,9 @@ def test_a_hanging_command_is_killed_with_its_whole_group(tmp_path: Path) -> Non
     assert took < 30
     parent, child = (int(p) for p in pids.read_text().split())
     deadline = time.monotonic() + 5
-    while (_alive(parent) or _alive(child)) and time.monotonic() < deadline:
+    while (process_alive(parent) or process_alive(child)) and time.monotonic() < deadline:
         time.sleep(0.05)
-    assert not _alive(parent) and not _alive(child)
+    assert not process_alive(parent) and not process_alive(child)
 
 
 def test_what_a_finished_program_left_running_is_killed(tmp_path: Path, motion: Path) -> None:
@@ -560,9 +548,9 @@ def test_what_a_finished_program_left_running_is_killed(tmp_path: Path, motion: 
     assert run(CommandBackend(planar_spec(), f"{PY} {prog} {{out}}"))["n_obs"] == 150
     child = int(pids.read_text())
     deadline = time.monotonic() + 5
-    while _alive(child) and time.monotonic() < deadline:
+    while process_alive(child) and time.monotonic() < deadline:
         time.sleep(0.05)
-    assert not _alive(child)
+    assert not process_alive(child)
 
 
 def writer(tmp_path: Path, name: str, content: str | bytes, filename: str) -> CommandBackend:
@@ -742,7 +730,7 @@ def test_close_kills_a_running_command(tmp_path: Path) -> None:
     thread.join(timeout=10)
     assert not thread.is_alive()
     assert errors and errors[0].code == "exit"
-    assert not _alive(int(pids.read_text()))
+    assert not process_alive(int(pids.read_text()))
 
 
 # -- the agent command line ---------------------------------------------------------------------

@@ -9,32 +9,22 @@ import sys
 import textwrap
 from pathlib import Path
 
-from tests.support import wait_for
+import pytest
+
+from tests.support import process_alive, wait_for
 
 REPO = Path(__file__).resolve().parents[2]
 
 PARENT = textwrap.dedent("""
-    import os, time
+    import time
     from service.proposal_processes import proposal_pool
     pool = proposal_pool(2)
-    # two calls at once start both workers; each answers with its pid
-    pids = {f.result() for f in [pool.submit(time.sleep, 0.3) for _ in range(2)]
-            for f in [pool.submit(os.getpid)]}
-    print(*sorted(set(pool._processes)), flush=True)
+    # two calls at once start both workers
+    for f in [pool.submit(time.sleep, 0.3) for _ in range(2)]:
+        f.result()
+    print(*sorted(pool._processes), flush=True)
     time.sleep(120)
 """)
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    # a zombie waiting for its (dead) parent's reaper counts as gone
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
-    except FileNotFoundError:
-        return False
 
 
 def test_workers_exit_when_the_server_is_killed() -> None:
@@ -43,10 +33,10 @@ def test_workers_exit_when_the_server_is_killed() -> None:
     try:
         assert parent.stdout is not None
         workers = [int(p) for p in parent.stdout.readline().split()]
-        assert workers and all(_alive(p) for p in workers) and parent.pid not in workers
+        assert workers and all(process_alive(p) for p in workers) and parent.pid not in workers
         parent.send_signal(signal.SIGKILL)
         parent.wait(10)
-        assert wait_for(lambda: not any(_alive(p) for p in workers), timeout=15), workers
+        assert wait_for(lambda: not any(process_alive(p) for p in workers), timeout=15), workers
     finally:
         parent.kill()
 
@@ -60,3 +50,30 @@ def test_workers_run_nicer_than_their_server() -> None:
     finally:
         pool.shutdown()
     assert child == min(19, os.getpriority(os.PRIO_PROCESS, 0) + NICENESS)
+
+
+@pytest.mark.parametrize(("value", "message"), [
+    ("two", "valid integer"), ("-1", "greater than or equal to 0"),
+    ("65", "less than or equal to 64"), ("", "valid integer"),
+])
+def test_a_bad_process_count_is_refused_naming_the_setting(
+    monkeypatch: pytest.MonkeyPatch, value: str, message: str
+) -> None:
+    from service.server import build_settings
+
+    monkeypatch.setenv("APETUNE_ENGINE_PROPOSAL_PROCESSES", value)
+    with pytest.raises(ValueError, match=f"engine_proposal_processes: .*{message}"):
+        build_settings()
+
+
+def test_the_process_count_defaults_to_the_cpus_up_to_the_threads(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from service.settings import Settings
+
+    assert Settings(engine_proposal_processes=0).proposal_processes() == 0
+    assert Settings(engine_proposal_processes=3).proposal_processes() == 3
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0})
+    assert Settings().proposal_processes() == 0  # one CPU: the threads alone
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(32)))
+    assert Settings(engine_proposal_workers=4).proposal_processes() == 4
