@@ -705,9 +705,7 @@ class Engine:
         tuner = self._plain_tuner(c, done, in_flight)
         if c.options.get("stop"):
             tuner.stop = StopRule.parse(c.options["stop"])
-            # The rule's evidence: the EI stored with every trial, in the order it was asked.
-            trials = sorted(done + in_flight, key=lambda t: t.seq)
-            tuner.ei_trace = [t.proposal_ei for t in trials if t.proposal_ei is not None]
+            tuner.ei_trace = _ei_trace(done + in_flight)
         return tuner
 
     def _plain_tuner(self, c: CampaignRow, done: list[TrialRow], in_flight: list[TrialRow]
@@ -751,9 +749,7 @@ class Engine:
             warm_start=[list(w) for w in c.options.get("warm_start", ())],
             drop_untrusted=bool(c.options.get("drop_untrusted", False)),
             strategy_options=dict(c.strategy_options), stop=dict(stop) if stop else None,
-            # The rule's evidence: the EI stored with every trial, in the order it was asked.
-            ei_trace=[t.proposal_ei for t in sorted(done + in_flight, key=lambda t: t.seq)
-                      if t.proposal_ei is not None],
+            ei_trace=_ei_trace(done + in_flight),
         )
 
     def _ask_rows(self, c: CampaignRow, req: AskRequest
@@ -1327,6 +1323,12 @@ def _validation_view_of(campaign_id: int, v: CampaignRow, trials: Sequence[Trial
         executions=v.executions_per_trial, sse=sse, agents=agents,
         sse_mean=mean, sse_std=std, sse_ci95=ci, executions_recorded=len(executions),
     )
+
+
+def _ei_trace(trials: list[TrialRow]) -> list[float]:
+    """The stop rule's evidence: the EI stored with every trial, in the order it was asked."""
+    return [t.proposal_ei for t in sorted(trials, key=lambda t: t.seq)
+            if t.proposal_ei is not None]
 
 
 def _policy(c: CampaignRow) -> ExecutionPolicy:
