@@ -42,8 +42,9 @@ def ranking(system, **protocol) -> tuple[float, int]:
     return analysis.kendall_tau(sse, ape), int((sse < sse[np.argmin(ape)]).sum()) + 1
 
 
-def _fmt(d: dict, digits: int = 3) -> str:
-    return " / ".join(f"{d[c]:.{digits}g}" if digits < 3 else f"{d[c]:.3f}" for c in sorted(d))
+def _fmt(d: dict, spec: str = ".3f") -> str:
+    """The values of ``d`` in key order, as a table cell: AOL with ``.3f``, p-values ``.2g``."""
+    return " / ".join(format(d[c], spec) for c in sorted(d))
 
 
 def main() -> None:
@@ -74,8 +75,8 @@ def main() -> None:
         if hasattr(system, "backend"):
             system = replace(system, backend=MemoBackend(system.backend))
         choice = choose_filter(system, pilot, 4, seed=100, alpha=alpha)
-        row = (f"| {name} | {_fmt(choice.window_aol)} | {_fmt(choice.window_p, 2) or '–'} | "
-               f"{choice.window} | {_fmt(choice.accel_aol)} | {_fmt(choice.accel_p, 2) or '–'}"
+        row = (f"| {name} | {_fmt(choice.window_aol)} | {_fmt(choice.window_p, '.2g') or '–'} | "
+               f"{choice.window} | {_fmt(choice.accel_aol)} | {_fmt(choice.accel_p, '.2g') or '–'}"
                f" | ×{choice.accel_scale:g}")
         if args.pilot_only:
             print(f"{row} | – | – | – |", flush=True)
