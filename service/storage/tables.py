@@ -28,11 +28,14 @@ Connections
 and ``write()``. Every write runs in one transaction, and:
 
 - **SQLite**: WAL journal (readers never block the writer), ``foreign_keys=ON``,
-  ``busy_timeout``; writes of this process are serialised by one lock per database file, and
-  each write transaction starts with ``BEGIN IMMEDIATE``. The lock means threads of this process
-  never race for SQLite's single writer slot (so never see "database is locked"); IMMEDIATE
-  takes the slot up front, so a transaction that reads then writes cannot be refused halfway
-  by another *process*, it waits up to ``busy_timeout`` at BEGIN instead.
+  ``busy_timeout``; writes are serialised by one :class:`WriteLock` per database file (a
+  lock for this process's threads, and an ``flock`` on ``<file>-writer`` for other processes:
+  the server's engine process, a second server), and each write transaction starts with
+  ``BEGIN IMMEDIATE``. The lock means writers never race for SQLite's single writer slot (so
+  never see "database is locked", and never sleep in SQLite's busy handler); IMMEDIATE takes
+  the slot up front, so a transaction that reads then writes cannot be refused halfway by a
+  process that does not take the lock (an old server, the ``sqlite3`` shell): it waits up to
+  ``busy_timeout`` at BEGIN instead.
 - **PostgreSQL** (``postgresql+psycopg://``): no process lock; the store relies on row locks
   (``SELECT ... FOR UPDATE [SKIP LOCKED]``) at READ COMMITTED.
 
@@ -63,6 +66,9 @@ comparisons of timestamps (lease expiry) stay correct there too.
 
 from __future__ import annotations
 
+import fcntl
+import logging
+import os
 import threading
 from collections.abc import Iterator
 from contextlib import AbstractContextManager, contextmanager, nullcontext
@@ -93,6 +99,8 @@ from sqlalchemy import (
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column
 from sqlalchemy.pool import StaticPool
 from sqlalchemy.types import TypeDecorator
+
+log = logging.getLogger("apetune.storage")
 
 WRITE_OPTION = "apetune_write"
 """Execution option marking a connection used for a write transaction (SQLite: BEGIN IMMEDIATE)."""
@@ -330,15 +338,69 @@ class LeaseModel(Base):
     failed: Mapped[list[int] | None] = mapped_column(JSON, default=None)
 
 
+class WriteLock:
+    """The write lock of one SQLite database file: a reentrant lock for this process's
+    threads, and for a file on disk also an exclusive ``flock`` on ``<file>-writer`` held
+    while the outermost holder holds it, for other processes (the server's engine process,
+    ``service.engine_process``; a second server on the file).
+
+    Why the file lock, when ``BEGIN IMMEDIATE`` already excludes other processes: SQLite's
+    busy handler waits for the write slot by sleeping 1, 2, 5, 10, ... ms and trying again, so
+    against a process that commits back to back (a dispatcher under load) a writer of another
+    process waited 100s of ms, or until ``busy_timeout``. ``flock`` waits in the kernel and
+    wakes when the slot is released."""
+
+    def __init__(self, path: Path | None) -> None:
+        self._threads = threading.RLock()
+        self._path = path
+        self._fd: int | None = None
+        self._depth = 0
+
+    def __enter__(self) -> WriteLock:
+        self._threads.acquire()
+        if self._depth == 0 and self._path is not None:
+            try:
+                if self._fd is None:
+                    self._fd = self._open()
+                if self._fd is not None:
+                    fcntl.flock(self._fd, fcntl.LOCK_EX)
+            except BaseException:
+                self._threads.release()
+                raise
+        self._depth += 1
+        return self
+
+    def _open(self) -> int | None:
+        """The lock file's descriptor; None where it cannot be created (a read-only directory):
+        then only ``BEGIN IMMEDIATE`` and ``busy_timeout`` order the processes, as before."""
+        assert self._path is not None
+        try:
+            # O_CLOEXEC: a program the server starts must not inherit (and so hold) the lock
+            return os.open(self._path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        except OSError as exc:
+            log.warning("cannot open the SQLite write lock %s (%s); relying on busy_timeout",
+                        self._path, exc.strerror)
+            self._path = None
+            return None
+
+    def __exit__(self, *exc: object) -> None:
+        self._depth -= 1
+        try:
+            if self._depth == 0 and self._fd is not None:
+                fcntl.flock(self._fd, fcntl.LOCK_UN)
+        finally:
+            self._threads.release()
+
+
 # One lock per SQLite database *file*: two Database objects on one file (an old and a new
 # engine during a restart, a benchmark next to a server) must still take turns.
-_SQLITE_LOCKS: dict[str, threading.RLock] = {}
+_SQLITE_LOCKS: dict[str, WriteLock] = {}
 _SQLITE_LOCKS_GUARD = threading.Lock()
 
 
-def _sqlite_lock(key: str) -> threading.RLock:
+def _sqlite_lock(key: str, path: Path | None) -> WriteLock:
     with _SQLITE_LOCKS_GUARD:
-        return _SQLITE_LOCKS.setdefault(key, threading.RLock())
+        return _SQLITE_LOCKS.setdefault(key, WriteLock(path))
 
 
 class Database:
@@ -379,8 +441,12 @@ class Database:
         self.engine: Engine = create_engine(self.url, **kwargs)
         if self.is_sqlite:
             _configure_sqlite(self.engine, busy_timeout_ms, wal=not self.is_memory)
-            key = ":memory:" + str(id(self)) if self.is_memory else str(Path(database).resolve())
-            self._lock: AbstractContextManager[Any] = _sqlite_lock(key)
+            if self.is_memory:
+                self._lock: AbstractContextManager[Any] = _sqlite_lock(
+                    ":memory:" + str(id(self)), None)
+            else:
+                path = Path(database).expanduser().resolve()
+                self._lock = _sqlite_lock(str(path), path.with_name(path.name + "-writer"))
         else:
             self._lock = nullcontext()
         self._write_engine = self.engine.execution_options(**{WRITE_OPTION: True})
