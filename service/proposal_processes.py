@@ -37,10 +37,16 @@ def proposal_pool(workers: int) -> ProcessPoolExecutor:
 def _start_worker(parent: int) -> None:
     """In each worker: lower its priority (``NICENESS``), and exit once ``parent`` is gone."""
     os.nice(NICENESS)
+    exit_with_parent(parent)
+
+
+def exit_with_parent(parent: int) -> None:
+    """End this process (``os._exit(0)``) once ``parent`` is no longer its parent: orphaned,
+    its results could not be delivered any more (checked every ``PARENT_CHECK_SECONDS``)."""
 
     def watch() -> None:
         while os.getppid() == parent:
             time.sleep(PARENT_CHECK_SECONDS)
-        os._exit(0)  # orphaned: no result could be delivered any more
+        os._exit(0)
 
     threading.Thread(target=watch, name="apetune-parent-watch", daemon=True).start()
