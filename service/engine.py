@@ -50,6 +50,11 @@ other ``parallel_trials - 1`` trials of the campaign stay queued or leased meanw
 ``step()`` called from any other thread (tests, tools) proposes inline, so one ``step()``
 leaves every campaign topped up.
 
+``apetune server`` runs this worker in a process of its own (``worker=EngineProcess``,
+``service.engine_process``, ``settings.engine_process``): the server's engine then serves the
+transports only, and its ``wake()`` wakes the other process's worker. Everything above holds
+there unchanged, since the worker's decisions are taken from the store alone.
+
 Campaign options (``CampaignSpec``; stored in ``campaigns.options`` at creation)
 ------------------------------------------------------------------------------
 - ``baseline``: θ of the robot's current parameters, asked first and run on top of the budget;
@@ -102,7 +107,7 @@ from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from datetime import datetime
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, Protocol
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
@@ -165,6 +170,7 @@ __all__ = [
     "UnknownJob",
     "UnknownSystem",
     "ValidationView",
+    "Worker",
     "job_seed",
 ]
 
@@ -433,6 +439,20 @@ class TransientProposalError(RuntimeError):
     process died): the campaign is asked again at the next tick instead of failing."""
 
 
+class Worker(Protocol):
+    """The engine's worker run elsewhere than on a thread of this process
+    (``service.engine_process.EngineProcess``)."""
+
+    @property
+    def running(self) -> bool: ...
+
+    def start(self) -> None: ...
+
+    def stop(self, timeout: float = 10.0) -> None: ...
+
+    def wake(self) -> None: ...
+
+
 class Engine:
     """Campaign orchestration over a :class:`Store` (module docstring).
 
@@ -445,8 +465,11 @@ class Engine:
         settings: Settings | None = None,
         *,
         clock: Callable[[], datetime] = utcnow,
+        worker: Worker | None = None,
     ) -> None:
         self.store = store
+        # the worker in a process of its own (service.engine_process), or None: a thread here
+        self._worker_process = worker
         self.settings = settings or get_settings()
         self._clock = clock
         #: the agents' credential check (``service.identity``), for the transports and REST
@@ -470,6 +493,9 @@ class Engine:
 
     def start(self) -> None:
         """Start the background worker (idempotent)."""
+        if self._worker_process is not None:
+            self._worker_process.start()
+            return
         if self._thread is not None and self._thread.is_alive():
             return
         self._stop.clear()
@@ -483,6 +509,9 @@ class Engine:
     def stop(self, timeout: float = 10.0) -> None:
         """Stop the worker (waiting up to ``timeout`` s for it) and its proposal threads (an ask
         in progress finishes)."""
+        if self._worker_process is not None:
+            self._worker_process.stop(timeout)
+            return
         self._stop.set()
         self._wake.set()
         thread, self._thread = self._thread, None
@@ -514,11 +543,16 @@ class Engine:
 
     @property
     def running(self) -> bool:
+        if self._worker_process is not None:
+            return self._worker_process.running
         return self._thread is not None and self._thread.is_alive()
 
     def wake(self) -> None:
         """Make the worker run its next step now instead of at the next tick."""
-        self._wake.set()
+        if self._worker_process is not None:
+            self._worker_process.wake()
+        else:
+            self._wake.set()
 
     def _run(self) -> None:
         self._local.worker = True

@@ -8,6 +8,10 @@ Zenoh session is opened before uvicorn starts for the same reason, and closed by
 lifespan shutdown (``on_shutdown``) and again, idempotently, on the way out; an unclosed Zenoh
 session would keep the process alive after uvicorn returns.
 
+The engine's worker runs in a process of its own beside this one (``settings.engine_process``,
+on by default with two CPUs or more; ``service.engine_process``): this process then serves the
+agents and REST only. :class:`EmbeddedServer` keeps the worker on a thread.
+
 Security: the HTTP server binds 127.0.0.1 by default. Binding any other address without
 ``APETUNE_API_TOKEN`` serves mutating REST calls to anyone who can reach the port, so the server
 then prints how to set a token (it still starts, for trusted networks and containers).
@@ -199,7 +203,7 @@ def run_server(
         raise ServerError(
             f"cannot open database {_safe_url(settings.database_url)}: {str(exc).splitlines()[0]}"
         ) from None
-    engine = Engine(store, settings)
+    engine = Engine(store, settings, worker=_engine_process(settings))
     dispatcher = Dispatcher(engine, settings)
     sock: socket.socket | None = None
     try:
@@ -233,6 +237,17 @@ def run_server(
         store.close()
         if sock is not None:
             sock.close()
+
+
+def _engine_process(settings: Any) -> Any:
+    """The engine's worker process (``service.engine_process``) when the settings ask for one,
+    with the declared systems this process registered (``--systems FILE``); else None."""
+    if not settings.uses_engine_process():
+        return None
+    from service.engine_process import EngineProcess
+    from tuner.registry import BUILTIN, SYSTEMS
+
+    return EngineProcess(settings, [spec for spec in SYSTEMS if spec.name not in BUILTIN])
 
 
 class EmbeddedServer:

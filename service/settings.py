@@ -119,6 +119,12 @@ class Settings(BaseSettings):
         description="worker processes for gp-bo proposals, whose fits hold the GIL (0: on the "
         "proposal threads; default: one per CPU up to engine_proposal_workers, 0 on one CPU)",
     )
+    engine_process: bool | None = Field(
+        default=None,
+        description="run `apetune server`'s engine worker (lease expiry, campaign completion, "
+        "refills, proposals) in a process of its own beside the one serving agents and REST; "
+        "default: on with two CPUs or more, off for an in-memory SQLite database",
+    )
 
     # -- limits on campaign specs ------------------------------------------------------------
     max_budget: int = Field(default=1000, ge=1)
@@ -170,9 +176,27 @@ class Settings(BaseSettings):
         """``engine_proposal_processes``, its default resolved on this machine."""
         if self.engine_proposal_processes is not None:
             return self.engine_proposal_processes
-        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
-            os.cpu_count() or 1)
+        cpus = _cpus()
         return 0 if cpus < 2 else min(cpus, self.engine_proposal_workers)
+
+    def uses_engine_process(self) -> bool:
+        """``engine_process``, its default resolved on this machine. An in-memory SQLite
+        database exists in one process only, so its engine always runs on a thread."""
+        if self._in_memory_sqlite:
+            return False
+        return self.engine_process if self.engine_process is not None else _cpus() >= 2
+
+    @property
+    def _in_memory_sqlite(self) -> bool:
+        url = self.database_url
+        return self.is_sqlite and (url.rstrip("/").endswith(":") or ":memory:" in url
+                                   or "mode=memory" in url)
+
+
+def _cpus() -> int:
+    """CPUs this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+        os.cpu_count() or 1)
 
 
 @lru_cache(maxsize=1)
