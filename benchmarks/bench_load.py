@@ -21,7 +21,8 @@ PostgreSQL schema), then:
    They do not declare liveliness tokens (the server registers agents on their pulls).
    Reported: executions/s (first to last ``recorded_at`` in the database), pull-with-job,
    empty-pull and report latency under load (p50/p99, ms, as seen by the agents), the
-   server process's CPU (% of one core, from ``/proc``) and peak resident memory (MiB),
+   server process's CPU (% of one core, from ``/proc``; and of each role of its child
+   processes: the engine process, the proposal workers) and peak resident memory (MiB),
    and per campaign the **proposal latency**: for each trial queued to refill the campaign,
    the time from the completion that made room for it to its ``created_at`` (ms).
 3. **Store alone**: the two hot transactions in this process, one at a time, on the same kind
@@ -153,6 +154,12 @@ def load(fleet: Fleet, args: argparse.Namespace) -> dict[str, Any]:
         "report_ms": percentiles(merged["report"]),
         "error_replies": len(merged["errors"]),
         "server_cpu_percent_of_one_core": round(100 * run.server_cpu_s / run.wall_s, 1),
+        # the server's process and its children by role (the engine process, the proposal
+        # workers), each in % of one core over the load phase
+        "server_processes_cpu_percent_of_one_core": {
+            role: round(100 * cpu / run.wall_s, 1)
+            for role, cpu in sorted(run.cpu_s_by_role.items())
+        },
         "server_peak_rss_mib": round(run.server_peak_rss_mib, 1),
         "proposal_latency_ms": proposal_latency(trials, strategies),
         "job_wait_while_budget_left_ms": job_waits(merged["job_wait"], trials),

@@ -33,7 +33,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -271,6 +271,47 @@ def proc_stats(pid: int) -> tuple[float, float]:
     return cpu, hwm
 
 
+def process_tree(pid: int) -> dict[int, str]:
+    """``pid`` and its descendants, each with its role in a server: ``server`` (``pid``),
+    ``engine`` (its spawned child, ``service.engine_process``), ``helper`` (multiprocessing's
+    resource tracker) or ``proposals`` (deeper: the proposal worker processes)."""
+    parents: dict[int, int] = {}
+    commands: dict[int, bytes] = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            parents[int(entry.name)] = int(
+                (entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            commands[int(entry.name)] = (entry / "cmdline").read_bytes()
+        except (OSError, ValueError, IndexError):
+            continue  # ended while we looked
+    roles = {pid: "server"}
+    depth = {pid: 0}
+    grew = True
+    while grew:
+        grew = False
+        for child, parent in parents.items():
+            if parent in depth and child not in depth:
+                depth[child] = depth[parent] + 1
+                roles[child] = ("helper" if b"resource_tracker" in commands.get(child, b"")
+                                else "engine" if depth[child] == 1 else "proposals")
+                grew = True
+    return roles
+
+
+def tree_cpu(pid: int) -> dict[int, tuple[str, float]]:
+    """(role, user + system CPU seconds) of ``pid`` and each of its descendants
+    (:func:`process_tree`) now; a process that ends between the scans is left out."""
+    out = {}
+    for p, role in process_tree(pid).items():
+        try:
+            out[p] = (role, proc_stats(p)[0])
+        except (OSError, ValueError, IndexError):
+            continue
+    return out
+
+
 def as_utc(value: Any) -> datetime:
     """A timestamp read back from either database, as aware UTC."""
     if isinstance(value, str):  # SQLite returns the stored (naive UTC) text
@@ -350,6 +391,10 @@ class LoadRun:
     server_cpu_s: float
     server_peak_rss_mib: float
     log: dict[str, list[Any]]
+    #: CPU seconds over the run of the server's process and each role of its descendants
+    #: (:func:`process_tree`: ``server``, ``engine``, ``proposals``, ``helper``); processes
+    #: that ended before the run did are not counted
+    cpu_s_by_role: dict[str, float] = field(default_factory=dict)
 
 
 @contextmanager
@@ -392,7 +437,7 @@ def run_load(fleet: Fleet, cids: list[int], agents: int, processes: int,
     outs = [fleet.workdir / f"pool-{k}.json" for k in range(len(groups))]
     wait_for(lambda: all(fleet.status(c)["progress"]["trials_queued"] > 0 for c in cids), 60,
              "the first trials")
-    cpu0, _ = proc_stats(fleet.server.pid)
+    cpu0 = tree_cpu(fleet.server.pid)
     t0 = time.monotonic()
     pools = [
         subprocess.Popen(
@@ -406,7 +451,8 @@ def run_load(fleet: Fleet, cids: list[int], agents: int, processes: int,
             wait_for(lambda: all(fleet.status(c)["status"] == "completed" for c in cids),
                      timeout, "the campaigns", poll=poll)
             wall = time.monotonic() - t0
-            cpu1, hwm = proc_stats(fleet.server.pid)
+            cpu1 = tree_cpu(fleet.server.pid)
+            _, hwm = proc_stats(fleet.server.pid)
     finally:
         stop_file.touch()
         for p in pools:
@@ -416,7 +462,10 @@ def run_load(fleet: Fleet, cids: list[int], agents: int, processes: int,
                 p.send_signal(signal.SIGKILL)
     logs = [json.loads(out.read_text()) for out in outs]
     merged = {k: [x for log in logs for x in log[k]] for k in logs[0]}
-    return LoadRun(wall, cpu1 - cpu0, hwm, merged)
+    by_role: dict[str, float] = {}
+    for p, (role, cpu) in cpu1.items():
+        by_role[role] = by_role.get(role, 0.0) + cpu - cpu0.get(p, (role, 0.0))[1]
+    return LoadRun(wall, by_role.get("server", 0.0), hwm, merged, by_role)
 
 
 USAGE = ("usage: python -m service.loadtest --agent-pool ENDPOINT OUT STOP_FILE "
