@@ -532,7 +532,7 @@ class Engine:
 
     def _new_processes(self) -> ProcessPoolExecutor | None:
         n = self.settings.proposal_processes()
-        return proposal_pool(n) if n else None
+        return proposal_pool(n, warm=PROCESS_STRATEGIES) if n else None
 
     def _restart_processes(self, broken: ProcessPoolExecutor) -> None:
         with self._proposing_lock:

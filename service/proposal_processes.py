@@ -11,6 +11,7 @@ import multiprocessing
 import os
 import threading
 import time
+from collections.abc import Iterable
 from concurrent.futures import ProcessPoolExecutor
 
 #: How often a worker checks that its server is still there (s).
@@ -21,23 +22,38 @@ PARENT_CHECK_SECONDS = 1.0
 NICENESS = 10
 
 
-def proposal_pool(workers: int) -> ProcessPoolExecutor:
+def proposal_pool(workers: int, warm: Iterable[str] = ()) -> ProcessPoolExecutor:
     """``workers`` spawned processes, nicer than this one (``NICENESS``), that exit when the
-    process that made them is gone.
+    process that made them is gone, all started now, each importing the modules of the
+    strategies ``warm`` names.
 
     spawn, not fork: the server runs Zenoh's and the database's threads, which a forked
     child would inherit in whatever state they were in. A worker blocked on its call queue
     does not notice its parent dying (it holds both ends of that queue's pipe), so after a
     kill -9 of the server it would live on, holding a GP's memory; each one watches its
-    parent instead."""
-    return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_start_worker, initargs=(os.getpid(),))
+    parent instead.
+
+    Started now, warm: a pool starts its workers on demand, and a worker's first ask imported
+    the tuner and scikit-learn (2-3 CPU s at nice 10) while the campaigns' first refills were
+    due, so agents waited over 1 s for jobs at a server's start (``docs/BENCHMARKS.md``)."""
+    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_start_worker, initargs=(os.getpid(), tuple(warm)))
+    for _ in range(workers):
+        pool.submit(os.getpid)  # no worker is idle yet, so each call starts one
+    return pool
 
 
-def _start_worker(parent: int) -> None:
-    """In each worker: lower its priority (``NICENESS``), and exit once ``parent`` is gone."""
+def _start_worker(parent: int, warm: tuple[str, ...] = ()) -> None:
+    """In each worker: lower its priority (``NICENESS``), exit once ``parent`` is gone, and
+    import what an ask of the strategies ``warm`` needs."""
     os.nice(NICENESS)
     exit_with_parent(parent)
+    if warm:
+        import tuner.campaign  # noqa: F401  (ask_from_rows and what it reads with)
+        from tuner.strategies import strategy_class
+
+        for name in warm:
+            strategy_class(name)
 
 
 def exit_with_parent(parent: int) -> None:

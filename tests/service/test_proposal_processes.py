@@ -77,3 +77,28 @@ def test_the_process_count_defaults_to_the_cpus_up_to_the_threads(
     assert Settings().proposal_processes() == 0  # one CPU: the threads alone
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(32)))
     assert Settings(engine_proposal_workers=4).proposal_processes() == 4
+
+
+def test_the_pool_starts_its_workers_at_once_with_the_strategies_imported() -> None:
+    """No caller's ask starts a worker or imports scikit-learn (2-3 CPU s) at a server's
+    start: the workers are there, warm, before the first ask."""
+    from service.proposal_processes import proposal_pool
+
+    pool = proposal_pool(2, warm=["gp-bo"])
+    try:
+        assert wait_for(lambda: len(pool._processes) == 2, timeout=30)
+        workers = list(pool._processes)
+
+        def warm() -> bool:
+            return all("/sklearn/" in Path(f"/proc/{p}/maps").read_text() for p in workers)
+
+        assert wait_for(warm, timeout=60), "a worker did not import gp-bo's modules"
+    finally:
+        pool.shutdown()
+    cold = proposal_pool(1)
+    try:
+        cold.submit(os.getpid).result(timeout=60)
+        (pid,) = cold._processes
+        assert "/sklearn/" not in Path(f"/proc/{pid}/maps").read_text()
+    finally:
+        cold.shutdown()
