@@ -39,7 +39,7 @@ import threading
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
-from service.proposal_processes import exit_with_parent
+from service.proposal_processes import exit_with_parent, name_process
 
 if TYPE_CHECKING:
     from multiprocessing.connection import Connection
@@ -49,6 +49,8 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("apetune.engine")
 
+#: The engine process's name, as ``top``, ``ps -o comm`` and ``/proc/PID/comm`` show it.
+PROCESS_NAME = "apetune-engine"
 #: How often the server checks that its engine process is alive (s).
 WATCH_SECONDS = 1.0
 #: How long a new engine process may take to start its engine before it is counted as failed
@@ -171,6 +173,7 @@ def serve(settings: Settings, systems: Sequence[SystemSpec], level: int, wake: C
     # Ctrl-C reaches the whole process group; the server stops this process itself.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     exit_with_parent(parent)
+    name_process(PROCESS_NAME)
     logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
 
     from service.engine import Engine

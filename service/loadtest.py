@@ -273,29 +273,31 @@ def proc_stats(pid: int) -> tuple[float, float]:
 
 def process_tree(pid: int) -> dict[int, str]:
     """``pid`` and its descendants, each with its role in a server: ``server`` (``pid``),
-    ``engine`` (its spawned child, ``service.engine_process``), ``helper`` (multiprocessing's
-    resource tracker) or ``proposals`` (deeper: the proposal worker processes)."""
+    ``engine`` (``service.engine_process``), ``proposals`` (``service.proposal_processes``),
+    or ``helper`` (anything else: multiprocessing's resource tracker), by the names those
+    processes give themselves (``/proc/PID/comm``)."""
+    from service.engine_process import PROCESS_NAME
+    from service.proposal_processes import WORKER_NAME
+
+    by_name = {PROCESS_NAME: "engine", WORKER_NAME: "proposals"}
     parents: dict[int, int] = {}
-    commands: dict[int, bytes] = {}
+    names: dict[int, str] = {}
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit():
             continue
         try:
             parents[int(entry.name)] = int(
                 (entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            commands[int(entry.name)] = (entry / "cmdline").read_bytes()
+            names[int(entry.name)] = (entry / "comm").read_text().strip()
         except (OSError, ValueError, IndexError):
             continue  # ended while we looked
     roles = {pid: "server"}
-    depth = {pid: 0}
     grew = True
     while grew:
         grew = False
         for child, parent in parents.items():
-            if parent in depth and child not in depth:
-                depth[child] = depth[parent] + 1
-                roles[child] = ("helper" if b"resource_tracker" in commands.get(child, b"")
-                                else "engine" if depth[child] == 1 else "proposals")
+            if parent in roles and child not in roles:
+                roles[child] = by_name.get(names.get(child, ""), "helper")
                 grew = True
     return roles
 

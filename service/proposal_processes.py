@@ -20,6 +20,8 @@ PARENT_CHECK_SECONDS = 1.0
 #: report waiting for the CPU behind it (or behind a worker's start, importing scikit-learn for
 #: 2-3 CPU s) holds up an agent that has a job to run.
 NICENESS = 10
+#: The workers' process name, as ``top``, ``ps -o comm`` and ``/proc/PID/comm`` show it.
+WORKER_NAME = "apetune-propose"
 
 
 def proposal_pool(workers: int, warm: Iterable[str] = ()) -> ProcessPoolExecutor:
@@ -48,6 +50,7 @@ def _start_worker(parent: int, warm: tuple[str, ...] = ()) -> None:
     import what an ask of the strategies ``warm`` needs."""
     os.nice(NICENESS)
     exit_with_parent(parent)
+    name_process(WORKER_NAME)
     if warm:
         import tuner.campaign  # noqa: F401  (ask_from_rows and what it reads with)
         from tuner.strategies import strategy_class
@@ -66,3 +69,16 @@ def exit_with_parent(parent: int) -> None:
         os._exit(0)
 
     threading.Thread(target=watch, name="apetune-parent-watch", daemon=True).start()
+
+
+def name_process(name: str) -> None:
+    """Give this process the name ``top`` and ``ps -o comm`` show (Linux: ``prctl
+    PR_SET_NAME``, at most 15 bytes): spawned children are otherwise all "python". Elsewhere,
+    or if the call fails, nothing happens."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(15, name.encode()[:15], 0, 0, 0)  # 15: PR_SET_NAME
+    except (OSError, AttributeError):
+        pass

@@ -62,6 +62,11 @@ def test_the_engine_process_drives_a_campaign_the_server_serves(
     assert wait_for(lambda: engine.running, START), "the engine process never became ready"
     assert engine.health()["worker"] == "running"
     assert worker.pid != os.getpid()
+    # named for top and ps, and for bench_load's CPU by role
+    assert Path(f"/proc/{worker.pid}/comm").read_text().strip() == "apetune-engine"
+    from service.loadtest import process_tree
+
+    assert process_tree(os.getpid())[worker.pid] == "engine"
     cid = engine.create_campaign(SPEC).campaign.id
     # This process never steps: every trial queued and the completion come from the other one.
     assert wait_for(lambda: (_run_one(engine) or True)

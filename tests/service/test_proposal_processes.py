@@ -93,6 +93,8 @@ def test_the_pool_starts_its_workers_at_once_with_the_strategies_imported() -> N
             return all("/sklearn/" in Path(f"/proc/{p}/maps").read_text() for p in workers)
 
         assert wait_for(warm, timeout=60), "a worker did not import gp-bo's modules"
+        assert {Path(f"/proc/{p}/comm").read_text().strip() for p in workers} == {
+            "apetune-propose"}
     finally:
         pool.shutdown()
     cold = proposal_pool(1)
