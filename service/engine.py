@@ -580,7 +580,8 @@ class Engine:
         campaigns = self.store.list_campaigns(ACTIVE_STATUSES)
         if not campaigns:
             return
-        counts = self.store.trial_counts([c.id for c in campaigns])
+        # the states only: a step reads nothing else (Store.trial_counts)
+        counts = self.store.trial_counts([c.id for c in campaigns], executions=False)
         on_worker = getattr(self._local, "worker", False)
         for campaign in campaigns:
             if on_worker and self._stop.is_set():
@@ -605,7 +606,7 @@ class Engine:
                 log.info("validation %s of campaign %s completed", c.id, c.parent_id)
             return
         if _policy(c).adaptive and c.system in SYSTEMS and self._race(c):
-            n = self.store.trial_counts([c.id]).get(c.id, TrialCounts())
+            n = self.store.trial_counts([c.id], executions=False).get(c.id, TrialCounts())
         # The baseline trial is run on top of the budget.
         total = c.budget + (1 if c.baseline is not None else 0)
         if n.completed >= total:

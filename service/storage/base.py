@@ -191,8 +191,13 @@ class Store(ABC):
         """
 
     @abstractmethod
-    def trial_counts(self, campaign_ids: Iterable[int] | None = None) -> dict[int, TrialCounts]:
-        """Trial counts per campaign (every requested id present, zeros if it has none)."""
+    def trial_counts(self, campaign_ids: Iterable[int] | None = None, *,
+                     executions: bool = True) -> dict[int, TrialCounts]:
+        """Trial counts per campaign (every requested id present, zeros if it has none).
+
+        ``executions=False`` counts the trials' states only, leaving ``executions`` and
+        ``conflicts`` at 0: the engine's step reads nothing else, and counting every
+        recorded execution of the active campaigns on every step grew with the campaigns."""
 
     # trials --------------------------------------------------------------------------------
 

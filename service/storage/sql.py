@@ -135,6 +135,27 @@ _N_CONFLICTS = (
 )
 """Conflicting results stored for the outer query's trial."""
 
+# trial_counts' three counts, built once (``ids``: the campaigns, an expanding IN list)
+_COUNT_BY_STATE = (
+    select(TrialModel.campaign_id, TrialModel.state, func.count(),
+           func.sum(case((TrialModel.dropped.is_(True), 1), else_=0)),
+           func.sum(case((TrialModel.failed.is_(True), 1), else_=0)))
+    .where(TrialModel.campaign_id.in_(bindparam("ids", expanding=True)))
+    .group_by(TrialModel.campaign_id, TrialModel.state)
+)
+_COUNT_EXECUTIONS = (
+    select(TrialModel.campaign_id, func.count(ExecutionModel.id))
+    .join(ExecutionModel, ExecutionModel.trial_id == TrialModel.id)
+    .where(TrialModel.campaign_id.in_(bindparam("ids", expanding=True)))
+    .group_by(TrialModel.campaign_id)
+)
+_COUNT_CONFLICTS = (
+    select(TrialModel.campaign_id, func.count(_CONFLICTS.c.id))
+    .join(_CONFLICTS, _CONFLICTS.c.trial_id == TrialModel.id)
+    .where(TrialModel.campaign_id.in_(bindparam("ids", expanding=True)))
+    .group_by(TrialModel.campaign_id)
+)
+
 _STORED_EXECUTION = select(_EXECUTIONS.c.metrics, _EXECUTIONS.c.agent).where(
     _EXECUTIONS.c.trial_id == bindparam("trial_id"), _EXECUTIONS.c.exec_index == bindparam("index")
 )
@@ -665,44 +686,28 @@ class SqlStore(Store):
 
         return self._retry(tx)
 
-    def trial_counts(self, campaign_ids: Iterable[int] | None = None) -> dict[int, TrialCounts]:
+    def trial_counts(self, campaign_ids: Iterable[int] | None = None, *,
+                     executions: bool = True) -> dict[int, TrialCounts]:
         ids = None if campaign_ids is None else list(campaign_ids)
-        by_state = (
-            select(TrialModel.campaign_id, TrialModel.state, func.count(),
-                   func.sum(case((TrialModel.dropped.is_(True), 1), else_=0)),
-                   func.sum(case((TrialModel.failed.is_(True), 1), else_=0)))
-            .group_by(TrialModel.campaign_id, TrialModel.state)
-        )
-        execs = (
-            select(TrialModel.campaign_id, func.count(ExecutionModel.id))
-            .join(ExecutionModel, ExecutionModel.trial_id == TrialModel.id)
-            .group_by(TrialModel.campaign_id)
-        )
-        conflicts = (
-            select(TrialModel.campaign_id, func.count(_CONFLICTS.c.id))
-            .join(_CONFLICTS, _CONFLICTS.c.trial_id == TrialModel.id)
-            .group_by(TrialModel.campaign_id)
-        )
-        if ids is not None:
-            by_state = by_state.where(TrialModel.campaign_id.in_(ids))
-            execs = execs.where(TrialModel.campaign_id.in_(ids))
-            conflicts = conflicts.where(TrialModel.campaign_id.in_(ids))
         acc: dict[int, dict[str, int]] = {}
         with self.db.read() as s:
             if ids is None:
                 ids = list(s.scalars(select(CampaignModel.id)))
             for cid in ids:
                 acc[cid] = {}
-            for cid, state, n, dropped, failed in s.execute(by_state):
+            if not ids:
+                return {}
+            for cid, state, n, dropped, failed in s.execute(_COUNT_BY_STATE, {"ids": ids}):
                 d = acc.setdefault(cid, {})
                 d[state] = int(n)
                 if state == "completed":
                     d["dropped"] = int(dropped or 0)
                     d["failed"] = int(failed or 0)
-            for cid, n in s.execute(execs):
-                acc.setdefault(cid, {})["executions"] = int(n)
-            for cid, n in s.execute(conflicts):
-                acc.setdefault(cid, {})["conflicts"] = int(n)
+            if executions:
+                for cid, n in s.execute(_COUNT_EXECUTIONS, {"ids": ids}):
+                    acc.setdefault(cid, {})["executions"] = int(n)
+                for cid, n in s.execute(_COUNT_CONFLICTS, {"ids": ids}):
+                    acc.setdefault(cid, {})["conflicts"] = int(n)
         return {cid: TrialCounts(**d) for cid, d in acc.items()}
 
     def campaign_page(

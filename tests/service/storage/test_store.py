@@ -7,6 +7,7 @@ import math
 import threading
 from collections import Counter
 from collections.abc import Callable
+from dataclasses import replace
 from datetime import timedelta
 from typing import TYPE_CHECKING
 
@@ -22,10 +23,12 @@ from service.storage import (
     NewCampaign,
     NotFound,
     SqlStore,
+    TrialCounts,
     UnknownJob,
 )
 from service.storage.sql import _is_duplicate_execution
 from service.storage.tables import ExecutionModel, utcnow
+from tests.support import sql_statements
 
 if TYPE_CHECKING:
     from tests.service.conftest import FakeClock
@@ -265,6 +268,14 @@ def test_a_conflicting_result_is_stored_and_the_trial_re_run(
     assert again.state == "completed" and again.dropped and again.conflicts == 1
     assert store.list_conflicts(rerun.id)[0].action == "dropped"
     assert store.trial_counts([cid])[cid].conflicts == 2
+    # the engine's step reads the states alone: the same states, nothing joined
+    with sql_statements(store) as sent:
+        states = store.trial_counts([cid, 10**6], executions=False)
+    assert states[10**6] == TrialCounts()
+    full = store.trial_counts([cid])[cid]
+    assert states[cid] == replace(full, executions=0, conflicts=0)
+    assert full.executions > 0
+    assert not [q for q in sent if "executions" in q or "execution_conflicts" in q], sent
     with pytest.raises(NotFound):
         store.list_conflicts(10**6)
 
