@@ -7,8 +7,10 @@ For each backend: a fresh database (a temporary SQLite file; a throw-away Postgr
 one campaign filled through the real store API (queue trials, lease each, report every
 execution; the rates of that are printed too), then the real server (uvicorn on loopback, the
 engine worker running) is asked ``--requests`` times, one request at a time over a keep-alive
-connection, for ``GET /api/campaigns/{id}`` and ``GET /api/campaigns/{id}/trials``. Prints JSON
-with p50/p99/mean in milliseconds per endpoint and backend.
+connection, for ``GET /api/campaigns/{id}`` and ``GET /api/campaigns/{id}/trials``. Also the
+engine step's count of the campaign (``Store.trial_counts(executions=False)``: the trials'
+states) against the full count with the executions and conflicts joined, alternating, in the
+same run. Prints JSON with p50/p99/mean in milliseconds per endpoint and backend.
 """
 
 from __future__ import annotations
@@ -136,11 +138,26 @@ def measure(client: httpx.Client, path: str, n: int) -> dict[str, Any]:
     }
 
 
+def step_counts(store: SqlStore, cid: int, n: int) -> dict[str, Any]:
+    """p50 (ms) of ``trial_counts([cid])`` with the execution joins and without (the engine
+    step's), ``n`` calls each, alternating."""
+    times: dict[bool, list[float]] = {True: [], False: []}
+    for _ in range(n):
+        for joins in (True, False):
+            t = time.perf_counter()
+            store.trial_counts([cid], executions=joins)
+            times[joins].append(time.perf_counter() - t)
+    full, states = (1e3 * statistics.median(times[k]) for k in (True, False))
+    return {"with_executions_p50_ms": round(full, 2), "states_only_p50_ms": round(states, 2),
+            "ratio": round(full / states, 2)}
+
+
 def run(backend: str, args: argparse.Namespace) -> dict[str, Any]:
     with database(backend, args.postgres_url) as url:
         store = SqlStore(url)
         try:
             cid, writes = fill(store, args.trials, args.executions)
+            counts = step_counts(store, cid, 50)
         finally:
             store.close()
         settings = Settings(database_url=url)
@@ -150,7 +167,8 @@ def run(backend: str, args: argparse.Namespace) -> dict[str, Any]:
             trials = measure(client, f"/api/campaigns/{cid}/trials?limit=1000", args.requests)
             got = client.get(f"/api/campaigns/{cid}").json()["progress"]
             assert got["trials_completed"] == args.trials, got
-    return {"writes": writes, "campaign_detail": detail, "trial_list": trials}
+    return {"writes": writes, "step_counts": counts, "campaign_detail": detail,
+            "trial_list": trials}
 
 
 def main() -> None:
