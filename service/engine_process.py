@@ -72,6 +72,9 @@ class EngineProcess:
         self._ready = self._ctx.RawValue("b", 0)  # no lock: a killed child cannot hold one
         self._process: Any = None
         self._wake_fd: int | None = None  # the server's end of the current child's wake pipe
+        # Guards _wake_fd: a write racing a close could otherwise land on whatever file
+        # reused the descriptor's number (the database's, say).
+        self._fd_lock = threading.Lock()
         self._lock = threading.Lock()
         self._watch: threading.Thread | None = None
         self._stopping = threading.Event()
@@ -102,7 +105,6 @@ class EngineProcess:
 
     def _spawn(self) -> None:
         """A new child with a new wake pipe (under ``_lock``)."""
-        self._close_wake()
         reader, writer = self._ctx.Pipe(duplex=False)
         self._ready.value = 0
         self._process = self._ctx.Process(
@@ -113,15 +115,18 @@ class EngineProcess:
         self._process.start()
         reader.close()  # the child has its copy; the pipe's EOF must follow the server's end
         # Only the raw descriptor is kept: os.write of one byte is atomic and never blocks.
-        self._wake_fd = os.dup(writer.fileno())
+        fd = os.dup(writer.fileno())
         writer.close()
-        os.set_blocking(self._wake_fd, False)
+        os.set_blocking(fd, False)
+        self._close_wake(fd)
         self.starts += 1
 
-    def _close_wake(self) -> None:
-        fd, self._wake_fd = self._wake_fd, None
-        if fd is not None:
-            os.close(fd)
+    def _close_wake(self, new: int | None = None) -> None:
+        """Close the current wake descriptor (the old child's end of file), keep ``new``."""
+        with self._fd_lock:
+            fd, self._wake_fd = self._wake_fd, new
+            if fd is not None:
+                os.close(fd)
 
     def _keep_alive(self) -> None:
         while not self._stopping.wait(WATCH_SECONDS):
@@ -137,15 +142,15 @@ class EngineProcess:
 
     def wake(self) -> None:
         """Make the engine process step now (after a report, a new campaign, a validation)."""
-        fd = self._wake_fd
-        if fd is None:
-            return
-        try:
-            os.write(fd, b"w")
-        except BlockingIOError:
-            pass  # the pipe is full of wake-ups the child has yet to read: it will step
-        except OSError:
-            pass  # the child is gone (EPIPE) or the pipe was just closed: the watch restarts it
+        with self._fd_lock:
+            if self._wake_fd is None:
+                return
+            try:
+                os.write(self._wake_fd, b"w")
+            except BlockingIOError:
+                pass  # the pipe is full of wake-ups the child has yet to read: it will step
+            except OSError:
+                pass  # the child is gone (EPIPE): the watch starts a new one
 
     def stop(self, timeout: float = 10.0) -> None:
         """Stop the engine process: a step or an ask in progress finishes (up to ``timeout``

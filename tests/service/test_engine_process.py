@@ -106,6 +106,27 @@ def test_stop_ends_the_engine_process_and_health_says_so(
     assert worker.starts == 1  # a stop is not a death: no new process
 
 
+def test_wake_never_blocks_a_report_on_a_stalled_engine_process(
+    split: tuple[Engine, EngineProcess],
+) -> None:
+    """A stopped (SIGSTOP) engine process reads no wake-ups: once its pipe is full, ``wake``
+    (on every report's path) drops the byte instead of blocking; the process, resumed, steps."""
+    engine, worker = split
+    assert wait_for(lambda: engine.running, START)
+    pid = worker.pid
+    assert pid is not None
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        for _ in range(200_000):  # the pipe holds 65,536
+            worker.wake()
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    cid = engine.create_campaign(SPEC).campaign.id
+    assert wait_for(lambda: (_run_one(engine) or True)
+                    and engine.get_campaign(cid).campaign.status == "completed", 60)
+    assert worker.starts == 1 and worker.pid == pid
+
+
 SERVER = textwrap.dedent("""
     import sys, time
     from service.engine_process import EngineProcess
