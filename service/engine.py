@@ -466,10 +466,15 @@ class Engine:
         *,
         clock: Callable[[], datetime] = utcnow,
         worker: Worker | None = None,
+        warm_proposals: bool = False,
     ) -> None:
         self.store = store
         # the worker in a process of its own (service.engine_process), or None: a thread here
         self._worker_process = worker
+        # Start the proposal workers with the worker, gp-bo imported (proposal_pool's warm):
+        # `apetune server` pays 2-3 CPU s per worker once, before its first refills are due;
+        # the embedded servers of the demo and of tests start workers on their first ask.
+        self._warm_proposals = warm_proposals
         self.settings = settings or get_settings()
         self._clock = clock
         #: the agents' credential check (``service.identity``), for the transports and REST
@@ -532,7 +537,9 @@ class Engine:
 
     def _new_processes(self) -> ProcessPoolExecutor | None:
         n = self.settings.proposal_processes()
-        return proposal_pool(n, warm=PROCESS_STRATEGIES) if n else None
+        if not n:
+            return None
+        return proposal_pool(n, warm=PROCESS_STRATEGIES if self._warm_proposals else ())
 
     def _restart_processes(self, broken: ProcessPoolExecutor) -> None:
         with self._proposing_lock:

@@ -188,7 +188,7 @@ def serve(settings: Settings, systems: Sequence[SystemSpec], level: int, wake: C
     for spec in systems:
         SYSTEMS.register(spec, replace=True)
     store = SqlStore(settings.database_url, busy_timeout_ms=settings.sqlite_busy_timeout_ms)
-    engine = Engine(store, settings)
+    engine = Engine(store, settings, warm_proposals=True)
     engine.start()
     ready.value = 1
     log.info("engine process %d started", os.getpid())

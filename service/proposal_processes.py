@@ -26,8 +26,8 @@ WORKER_NAME = "apetune-propose"
 
 def proposal_pool(workers: int, warm: Iterable[str] = ()) -> ProcessPoolExecutor:
     """``workers`` spawned processes, nicer than this one (``NICENESS``), that exit when the
-    process that made them is gone, all started now, each importing the modules of the
-    strategies ``warm`` names.
+    process that made them is gone. With ``warm`` (strategy names), all started now, each
+    importing those strategies' modules; else each on the first call that needs it.
 
     spawn, not fork: the server runs Zenoh's and the database's threads, which a forked
     child would inherit in whatever state they were in. A worker blocked on its call queue
@@ -38,10 +38,12 @@ def proposal_pool(workers: int, warm: Iterable[str] = ()) -> ProcessPoolExecutor
     Started now, warm: a pool starts its workers on demand, and a worker's first ask imported
     the tuner and scikit-learn (2-3 CPU s at nice 10) while the campaigns' first refills were
     due, so agents waited over 1 s for jobs at a server's start (``docs/BENCHMARKS.md``)."""
+    warm = tuple(warm)
     pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_start_worker, initargs=(os.getpid(), tuple(warm)))
-    for _ in range(workers):
-        pool.submit(os.getpid)  # no worker is idle yet, so each call starts one
+                               initializer=_start_worker, initargs=(os.getpid(), warm))
+    if warm:
+        for _ in range(workers):
+            pool.submit(os.getpid)  # no worker is idle yet, so each call starts one
     return pool
 
 

@@ -203,7 +203,7 @@ def run_server(
         raise ServerError(
             f"cannot open database {_safe_url(settings.database_url)}: {str(exc).splitlines()[0]}"
         ) from None
-    engine = Engine(store, settings, worker=_engine_process(settings))
+    engine = Engine(store, settings, worker=_engine_process(settings), warm_proposals=True)
     dispatcher = Dispatcher(engine, settings)
     sock: socket.socket | None = None
     try:
