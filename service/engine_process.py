@@ -30,6 +30,7 @@ the database as it is.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing
 import os
@@ -53,9 +54,6 @@ log = logging.getLogger("apetune.engine")
 PROCESS_NAME = "apetune-engine"
 #: How often the server checks that its engine process is alive (s).
 WATCH_SECONDS = 1.0
-#: How long a new engine process may take to start its engine before it is counted as failed
-#: (s): importing the tuner's stack takes 1-3 CPU s on a loaded machine.
-START_SECONDS = 60.0
 
 
 class EngineProcess:
@@ -145,12 +143,10 @@ class EngineProcess:
         with self._fd_lock:
             if self._wake_fd is None:
                 return
-            try:
+            # BlockingIOError: the pipe is full of wake-ups the child has yet to read, so it
+            # will step anyway; EPIPE: the child is gone, and the watch starts a new one.
+            with contextlib.suppress(OSError):
                 os.write(self._wake_fd, b"w")
-            except BlockingIOError:
-                pass  # the pipe is full of wake-ups the child has yet to read: it will step
-            except OSError:
-                pass  # the child is gone (EPIPE): the watch starts a new one
 
     def stop(self, timeout: float = 10.0) -> None:
         """Stop the engine process: a step or an ask in progress finishes (up to ``timeout``
