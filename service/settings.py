@@ -188,9 +188,9 @@ class Settings(BaseSettings):
 
     @property
     def _in_memory_sqlite(self) -> bool:
-        url = self.database_url
-        return self.is_sqlite and (url.rstrip("/").endswith(":") or ":memory:" in url
-                                   or "mode=memory" in url)
+        from service.storage.tables import is_memory_sqlite  # SQLAlchemy only when asked
+
+        return is_memory_sqlite(self.database_url)
 
 
 def _cpus() -> int:

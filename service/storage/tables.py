@@ -78,6 +78,7 @@ from typing import Any
 
 from sqlalchemy import (
     JSON,
+    URL,
     BigInteger,
     Boolean,
     DateTime,
@@ -398,6 +399,19 @@ _SQLITE_LOCKS: dict[str, WriteLock] = {}
 _SQLITE_LOCKS_GUARD = threading.Lock()
 
 
+def is_memory_sqlite(url: str | URL) -> bool:
+    """Whether ``url`` names an in-memory SQLite database, in any of its spellings:
+    ``sqlite://``, ``sqlite:///:memory:``, ``sqlite:///file::memory:?uri=true`` and
+    ``sqlite:///file:name?mode=memory&uri=true``. Such a database lives on one connection of
+    one process: the store keeps one connection, and the server runs its engine on a thread."""
+    parsed = make_url(url)
+    if parsed.get_backend_name() != "sqlite":
+        return False
+    database = parsed.database or ""
+    return (database in ("", ":memory:") or database.startswith("file::memory:")
+            or parsed.query.get("mode") == "memory")
+
+
 def _sqlite_lock(key: str, path: Path | None) -> WriteLock:
     with _SQLITE_LOCKS_GUARD:
         return _SQLITE_LOCKS.setdefault(key, WriteLock(path))
@@ -426,7 +440,7 @@ class Database:
             )
         self.is_sqlite = self.dialect == "sqlite"
         database = self.url.database or ""
-        self.is_memory = self.is_sqlite and database in ("", ":memory:")
+        self.is_memory = is_memory_sqlite(self.url)
         kwargs: dict[str, Any] = {"echo": echo}
         if self.is_sqlite:
             # The pool hands a connection to one thread at a time, so sharing across threads is
