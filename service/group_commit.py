@@ -8,16 +8,19 @@ requests that are waiting at the same moment in one ``Store.batch()``:
 * a worker thread hands its call to :meth:`GroupCommit.run` and blocks;
 * if fewer than ``batches`` batches are being committed, that thread becomes a *leader*: it
   takes every waiting call (at most ``max_batch``, its own among them), runs them one after the
-  other inside one ``batch()`` (each a savepoint: a call that raises leaves the others intact),
-  commits, and only then hands each caller its result. Calls that arrive meanwhile wait for the
-  next batch, whose leader is one of them. Under light load every batch holds one call (no added
-  latency); under load a batch holds what queued during the previous commit. SQLite has one
-  writer at a time, so one batch at a time there; on PostgreSQL a few batches overlap, so that
-  a call waiting for a row lock (or a WAL flush) does not hold up every other agent.
-* if the batch cannot commit (``Store.batch`` raised: a statement failed, the connection
-  dropped), nothing of it was acknowledged; every call of it runs again on its own, outside any
-  batch, and its caller gets that result (reports are idempotent; a pull leases again, and the
-  lost lease, if it was committed after all, is superseded by the agent's next pull).
+  other inside one ``batch()``, commits, and only then hands each caller its result. A call
+  that raises having only read (a refused report) leaves the others intact; one that raises
+  after it wrote aborts the batch (there are no savepoints), as in the next point. Calls that
+  arrive meanwhile wait for the next batch, whose leader is one of them. Under light load every
+  batch holds one call (no added latency); under load a batch holds what queued during the
+  previous commit. SQLite has one writer at a time, so one batch at a time there; on PostgreSQL
+  a few batches overlap, so that a call waiting for a row lock (or a WAL flush) does not hold
+  up every other agent.
+* if the batch cannot commit (``Store.batch`` raised: a statement failed, a call raised after
+  it wrote, the connection dropped), nothing of it was acknowledged; every call of it runs
+  again on its own, outside any batch, and its caller gets that result (reports are idempotent;
+  a pull leases again, and the lost lease, if it was committed after all, is superseded by the
+  agent's next pull).
 
 So an acknowledgement is still sent only after the commit that stored it (a ``kill -9`` at any
 point loses nothing acknowledged), and the database sees the same statements as without

@@ -56,7 +56,7 @@ the middle of a burst of concurrent reports).
   WAL record is flushed: ~7 ms on this machine's disk, 0.1 ms with ``off``, which would lose
   acknowledged commits if PostgreSQL itself crashed, so we do not use it). Group commit: the
   dispatcher runs the pulls and reports that wait at the same moment in one transaction
-  (``Database.batch``, a savepoint each; ``service.group_commit``), a few such batches at
+  (``Database.batch``; ``service.group_commit``), a few such batches at
   once (PostgreSQL also flushes concurrent commits together); every acknowledgement still
   waits for the commit that stored it.
 
@@ -471,6 +471,14 @@ class Database:
             if getattr(self._batch, "session", None) is not None:
                 self._batch.failed = True
 
+        @event.listens_for(self.engine, "before_cursor_execute")
+        def _count_changes(_conn: Any, _cursor: Any, statement: str, *_args: Any) -> None:
+            # What a write of a batch changed, for write(): any statement but a read (or the
+            # BEGIN that the batch's first statement brings, whichever write it is in).
+            if getattr(self._batch, "session", None) is not None and not statement.lstrip(
+            )[:6].upper().startswith(("SELECT", "BEGIN")):
+                self._batch.changes += 1
+
     @property
     def lock(self) -> AbstractContextManager[Any]:
         """The process-wide write lock of a SQLite file (a no-op context on PostgreSQL)."""
@@ -492,15 +500,23 @@ class Database:
 
     @contextmanager
     def write(self) -> Iterator[Session]:
-        """A write transaction; inside this thread's ``batch()``, a savepoint of the batch's
+        """A write transaction; inside this thread's ``batch()``, a part of the batch's
         transaction instead (committed with the batch: the caller acknowledges nothing before
-        ``batch()`` has returned)."""
+        ``batch()`` has returned; see ``batch()`` for what aborts it)."""
         outer: Session | None = getattr(self._batch, "session", None)
         if outer is not None:
-            # A savepoint, so that a write that fails (or raises after writing) leaves the
-            # batch's other writes intact, as its own transaction would have.
-            with outer.begin_nested():
+            # No savepoint (a SAVEPOINT and a RELEASE per request were a tenth of a busy
+            # dispatcher's CPU): a write that raises after it changed something aborts the
+            # whole batch instead, which its caller then runs again write by write. One that
+            # raises having only read (an unknown job, a report from the wrong agent: the
+            # hostile cases) leaves the batch as it was, so it cannot make others run twice.
+            changes = self._batch.changes
+            try:
                 yield outer
+            except BaseException:
+                if self._batch.changes != changes or outer.new or outer.dirty or outer.deleted:
+                    self._batch.failed = True
+                raise
             # Core UPDATEs bypass the ORM's identity map: the next write of the batch must
             # read rows as they are now, as a fresh transaction would.
             outer.expire_all()
@@ -519,14 +535,16 @@ class Database:
 
     @contextmanager
     def batch(self) -> Iterator[None]:
-        """Group commit: every ``write()`` of this thread inside the block is a savepoint of one
+        """Group commit: every ``write()`` of this thread inside the block is part of one
         transaction, committed (one COMMIT, on PostgreSQL one WAL flush) when the block exits
         normally and rolled back as a whole on an exception. Nested batches are refused.
 
-        A database error inside the block (even one a write caught, such as a unique-constraint
-        violation) aborts the batch with :class:`BatchAborted` at its end, rolled back: on
-        PostgreSQL the transaction may be unusable after it, and the caller must not
-        acknowledge what it did not see committed (it runs the writes again one by one).
+        The batch is aborted with :class:`BatchAborted` at its end, rolled back, when a
+        database error happened inside it (even one a write caught, such as a
+        unique-constraint violation: on PostgreSQL the transaction may be unusable after it)
+        or when a ``write()`` raised after it had changed something (there are no savepoints
+        to undo that change alone). The caller must not acknowledge what it did not see
+        committed: it runs the writes again one by one.
         """
         if self.in_batch:
             raise RuntimeError("batch() does not nest")
@@ -540,7 +558,7 @@ class Database:
             Session(self._write_engine, expire_on_commit=False) as session,
             session.begin(),
         ):
-            self._batch.session, self._batch.failed = session, False
+            self._batch.session, self._batch.failed, self._batch.changes = session, False, 0
             try:
                 yield
                 if self._batch.failed:

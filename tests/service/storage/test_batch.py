@@ -79,9 +79,11 @@ def test_a_batch_reads_its_own_writes_as_separate_transactions_would(
     assert not store.get_lease(second.job_id).active and store.get_lease(third.job_id).active
 
 
-def test_a_write_that_raises_leaves_the_other_writes_of_the_batch(
+def test_a_write_refused_before_it_wrote_leaves_the_other_writes_of_the_batch(
     store: SqlStore, db_url: str, queued: Callable[[int, int], int]
 ) -> None:
+    """Hostile reports (an unknown job, another agent's job) are refused having only read: the
+    batch goes on, so they cannot make the other agents' requests run twice."""
     queued(1, 3)
     lease = store.take_lease("a", ANY_SIM)
     assert lease is not None
@@ -91,15 +93,36 @@ def test_a_write_that_raises_leaves_the_other_writes_of_the_batch(
             store.record_execution("nope", lease.trial_id, 1, METRICS, "a")
         with pytest.raises(InvalidReport):
             store.record_execution(lease.job_id, lease.trial_id, 1, METRICS, "intruder")
-        # A write that fails after it wrote: rolled back to its savepoint, alone.
-        with pytest.raises(RuntimeError), store.db.write() as s:
-            s.add(ExecutionModel(trial_id=lease.trial_id, index=2, metrics=METRICS, agent="x",
-                                 recorded_at=utcnow()))
-            s.flush()
-            raise RuntimeError("after a write")
         assert store.record_execution(lease.job_id, lease.trial_id, 1, METRICS, "a") == "recorded"
     assert sorted(e.index for e in store.list_executions(lease.trial_id)) == [0, 1]
     assert _stored(db_url, lease.trial_id) == 2
+
+
+@pytest.mark.parametrize("flushed", [True, False])
+def test_a_write_that_raises_after_it_changed_something_aborts_the_batch(
+    store: SqlStore, db_url: str, queued: Callable[[int, int], int], flushed: bool
+) -> None:
+    """There are no savepoints to undo half a write: the batch is rolled back as a whole (its
+    caller runs each write again alone), whether the change reached the database or was only
+    pending in the session."""
+    queued(1, 3)
+    lease = store.take_lease("a", ANY_SIM)
+    assert lease is not None
+    with pytest.raises(BatchAborted), store.batch():
+        assert store.record_execution(lease.job_id, lease.trial_id, 0, METRICS, "a") == "recorded"
+        with pytest.raises(RuntimeError), store.db.write() as s:
+            s.add(ExecutionModel(trial_id=lease.trial_id, index=2, metrics=METRICS, agent="x",
+                                 recorded_at=utcnow()))
+            if flushed:
+                s.flush()
+            raise RuntimeError("after a write")
+        assert store.record_execution(lease.job_id, lease.trial_id, 1, METRICS, "a") == "recorded"
+    assert store.list_executions(lease.trial_id) == []
+    assert _stored(db_url, lease.trial_id) == 0
+    # Run again one by one, as the group commit does: the failing write alone is lost.
+    assert store.record_execution(lease.job_id, lease.trial_id, 0, METRICS, "a") == "recorded"
+    assert store.record_execution(lease.job_id, lease.trial_id, 1, METRICS, "a") == "recorded"
+    assert sorted(e.index for e in store.list_executions(lease.trial_id)) == [0, 1]
 
 
 def test_an_exception_in_the_batch_rolls_all_of_it_back(
