@@ -165,18 +165,57 @@ _INSERT_EXECUTION = insert(_EXECUTIONS)
 
 # The report's one read: its trial (locked: lock order campaign -> trial -> lease), the
 # trial's campaign and the job's lease, whatever trial that lease is for (checked after).
+# Plain columns, not ORM entities: building three entities was a tenth of a busy dispatcher's
+# CPU, and the hot path only reads them (the rare conflict loads the entities it changes).
+_CAMPAIGNS = CampaignModel.__table__
 _REPORT_LOCK = (
-    select(TrialModel, CampaignModel, LeaseModel)
-    .join(CampaignModel, CampaignModel.id == TrialModel.campaign_id)
-    .outerjoin(LeaseModel, LeaseModel.id == bindparam("job_id"))
-    .where(TrialModel.id == bindparam("trial_id"))
-    .with_for_update(of=TrialModel)
+    select(_TRIALS.c.state, _TRIALS.c.dropped, _TRIALS.c.executions_target,
+           _TRIALS.c.campaign_id, _CAMPAIGNS.c.executions_per_trial, _CAMPAIGNS.c.objective,
+           _CAMPAIGNS.c.options, _LEASES.c.id, _LEASES.c.trial_id, _LEASES.c.agent,
+           _LEASES.c.executions, _LEASES.c.failed, _LEASES.c.active, _LEASES.c.expires_at)
+    .join(_CAMPAIGNS, _CAMPAIGNS.c.id == _TRIALS.c.campaign_id)
+    .outerjoin(_LEASES, _LEASES.c.id == bindparam("job_id"))
+    .where(_TRIALS.c.id == bindparam("trial_id"))
+    .with_for_update(of=_TRIALS)
 )
+
+
+@dataclass(frozen=True, slots=True)
+class _LeaseView:
+    """What a report reads of its job's lease (the attributes ``LeaseModel`` has too)."""
+
+    id: str
+    trial_id: int
+    agent: str
+    executions: tuple[int, ...]
+    failed: tuple[int, ...]
+    active: bool
+    expires_at: datetime
+
+
+@dataclass(frozen=True, slots=True)
+class _ReportTarget:
+    """The trial a report is for (locked), its campaign's fields a report needs, the lease."""
+
+    trial_id: int
+    state: str
+    dropped: bool
+    campaign_id: int
+    objective: str
+    options: Mapping[str, Any]
+    n_exec: int  # executions the trial runs (_target)
+    lease: _LeaseView
 
 _END_LEASE_DONE = (
     update(_LEASES)
     .where(_LEASES.c.id == bindparam("b_job_id"))
     .values(active=False, ended_at=bindparam("b_now"), end_reason="done")
+)
+
+_SET_LEASE_FAILED = (
+    update(_LEASES)
+    .where(_LEASES.c.id == bindparam("b_job_id"))
+    .values(failed=bindparam("b_failed"))
 )
 
 _EXTEND_LEASE = (
@@ -343,7 +382,12 @@ def _conflict_row(r: Any) -> ConflictRow:
 
 def _target(trial: TrialModel, campaign: CampaignModel) -> int:
     """Executions ``trial`` runs: its own target, else the campaign's."""
-    return int(trial.executions_target or campaign.executions_per_trial)
+    return _target_of(trial.executions_target, campaign.executions_per_trial)
+
+
+def _target_of(trial_target: int | None, campaign_target: int) -> int:
+    """``_target`` on the two columns."""
+    return int(trial_target or campaign_target)
 
 
 def _execution_row(m: ExecutionModel) -> ExecutionRow:
@@ -459,7 +503,7 @@ class SqlStore(Store):
 
     def _retry(self, fn: Callable[[], T]) -> T:
         if self.db.in_batch:
-            # A savepoint of a group commit: its error aborts the batch (Database.batch),
+            # A write of a group commit: a database error aborts the batch (Database.batch),
             # whose caller runs every write again on its own, with these retries.
             return fn()
         for attempt in range(self.MAX_RETRIES):
@@ -1216,14 +1260,17 @@ class SqlStore(Store):
 
         def tx() -> RecordResult:
             with self.db.write() as s:
-                trial, campaign, lease, n_exec = self._report_target(
-                    s, job_id, trial_id, index, agent)
+                target = self._report_target(s, job_id, trial_id, index, agent)
                 done = self._recorded_indices(s, trial_id)
                 if index in done:
                     first = s.execute(_STORED_EXECUTION,
                                       {"trial_id": trial_id, "index": index}).one()
                     if same_result(first.metrics or {}, values):
                         return "duplicate"
+                    # Rare: the entities the conflict policy changes (already locked).
+                    trial = s.get(TrialModel, trial_id)
+                    campaign = s.get(CampaignModel, target.campaign_id)
+                    assert trial is not None and campaign is not None
                     self._record_conflict(s, trial, campaign, index, values, agent, job_id,
                                           started_at, finished_at, now, first.agent)
                     return "conflict"
@@ -1233,11 +1280,10 @@ class SqlStore(Store):
                     "finished_at": finished_at, "recorded_at": now,
                 })
                 done.add(index)
-                if lease.active:
-                    self._settle_lease(s, lease, trial, done, now, extend_lease_seconds)
-                if len(done) >= n_exec and trial.state not in ("completed", "cancelled"):
-                    self._complete_trial(s, trial_id, campaign.objective, now,
-                                         bool(trial.dropped))
+                if target.lease.active:
+                    self._settle_lease(s, target.lease, done, now, extend_lease_seconds)
+                if len(done) >= target.n_exec and target.state not in ("completed", "cancelled"):
+                    self._complete_trial(s, trial_id, target.objective, now, target.dropped)
                 return "recorded"
 
         try:
@@ -1251,54 +1297,60 @@ class SqlStore(Store):
 
     @staticmethod
     def _report_target(s: Session, job_id: str, trial_id: int, index: int, agent: str
-                       ) -> tuple[TrialModel, CampaignModel, LeaseModel, int]:
+                       ) -> _ReportTarget:
         """The trial (locked), campaign and lease a report of (job, trial, index) from
-        ``agent`` belongs to, and the trial's execution count; UnknownJob / InvalidReport
-        when it cannot belong to its job."""
+        ``agent`` belongs to; UnknownJob / InvalidReport when it cannot belong to its job."""
         # One read: the trial (locked first: lock order campaign -> trial -> lease; every
         # change to a lease happens under its trial's lock, so the lease read with it is
         # current), its campaign and the job's lease.
         found = s.execute(_REPORT_LOCK, {"job_id": job_id, "trial_id": trial_id}).first()
-        lease = found[2] if found is not None else s.get(LeaseModel, job_id)
-        if lease is None:
-            raise UnknownJob(f"unknown job {job_id!r}")
-        if found is None or lease.trial_id != trial_id:
+        if found is None or found.id is None:
+            lease_m = s.get(LeaseModel, job_id)
+            if lease_m is None:
+                raise UnknownJob(f"unknown job {job_id!r}")
+            leased_for = lease_m.trial_id
+        else:
+            leased_for = found.trial_id
+        if found is None or leased_for != trial_id:
+            raise InvalidReport(f"job {job_id} is for trial {leased_for}, not trial {trial_id}")
+        if found.agent != agent:
             raise InvalidReport(
-                f"job {job_id} is for trial {lease.trial_id}, not trial {trial_id}"
+                f"job {job_id} was leased to agent {found.agent!r}, not {agent!r}"
             )
-        if lease.agent != agent:
-            raise InvalidReport(
-                f"job {job_id} was leased to agent {lease.agent!r}, not {agent!r}"
-            )
-        trial, campaign, _ = found
-        n_exec = _target(trial, campaign)
+        n_exec = _target_of(found.executions_target, found.executions_per_trial)
         if not 0 <= index < n_exec:
             raise InvalidReport(
                 f"execution index {index} is out of range for trial {trial_id} "
                 f"(0..{n_exec - 1})"
             )
-        if index not in lease.executions:
+        executions = tuple(int(i) for i in found.executions)
+        if index not in executions:
             raise InvalidReport(
-                f"job {job_id} covers executions {sorted(lease.executions)}, not {index}"
+                f"job {job_id} covers executions {sorted(executions)}, not {index}"
             )
-        return trial, campaign, lease, n_exec
+        lease = _LeaseView(id=found.id, trial_id=trial_id, agent=found.agent,
+                           executions=executions, failed=tuple(found.failed or ()),
+                           active=bool(found.active), expires_at=found.expires_at)
+        return _ReportTarget(trial_id=trial_id, state=found.state, dropped=bool(found.dropped),
+                             campaign_id=found.campaign_id, objective=found.objective,
+                             options=found.options or {}, n_exec=n_exec, lease=lease)
 
     @staticmethod
-    def _settle_lease(s: Session, lease: LeaseModel, trial: TrialModel, done: set[int],
-                      now: datetime, extend_lease_seconds: float | None) -> None:
+    def _settle_lease(s: Session, lease: _LeaseView, done: set[int], now: datetime,
+                      extend_lease_seconds: float | None) -> None:
         """After a report under active ``lease``: end it when each of its indices is recorded
         or failed under it (a trial still missing executions then goes back to the queue: its
         failed indices are re-run under a new lease), else extend it (a report is a
         heartbeat)."""
         # The lease row carries its failed indices: no extra read on the report's hot path.
-        todo = set(lease.executions) - done - set(lease.failed or ())
+        todo = set(lease.executions) - done - set(lease.failed)
         if not todo:
             s.execute(_END_LEASE_DONE, {"b_job_id": lease.id, "b_now": now})
             if not set(lease.executions) <= done:
-                s.execute(_REQUEUE_LEASED, {"b_trial_id": trial.id, "b_now": now},
+                s.execute(_REQUEUE_LEASED, {"b_trial_id": lease.trial_id, "b_now": now},
                           execution_options={"synchronize_session": False})
                 log.info("lease %s of trial %s done with failed executions; they are queued "
-                         "again", lease.id, trial.id)
+                         "again", lease.id, lease.trial_id)
         elif extend_lease_seconds is not None:
             expires = now + timedelta(seconds=extend_lease_seconds)
             if expires > lease.expires_at:
@@ -1323,8 +1375,7 @@ class SqlStore(Store):
 
         def tx() -> RecordResult:
             with self.db.write() as s:
-                trial, campaign, lease, _ = self._report_target(
-                    s, job_id, trial_id, index, agent)
+                target = self._report_target(s, job_id, trial_id, index, agent)
                 if index in self._recorded_indices(s, trial_id):
                     return "duplicate"  # that execution succeeded (here or elsewhere)
                 attempts = list(s.scalars(
@@ -1338,17 +1389,17 @@ class SqlStore(Store):
                     "output_tail": output_tail, "agent": agent, "job_id": job_id,
                     "started_at": started_at, "finished_at": finished_at, "recorded_at": now,
                 })
-                lease.failed = [*(lease.failed or ()), index]
-                s.flush()  # before any Core UPDATE of the lease below
-                if trial.state in ("completed", "cancelled"):
+                lease = replace(target.lease, failed=(*target.lease.failed, index))
+                s.execute(_SET_LEASE_FAILED, {"b_job_id": job_id, "b_failed": list(lease.failed)})
+                if target.state in ("completed", "cancelled"):
                     return "recorded"  # stored for the record; it changes nothing
-                if len(attempts) + 1 > failure_retries(campaign.options):
+                if len(attempts) + 1 > failure_retries(target.options):
                     self._fail_trial(s, trial_id, now)
                     log.info("trial %s failed: execution %s failed %d times (last: %s: %s)",
                              trial_id, index, len(attempts) + 1, code, reason)
                 elif lease.active:
-                    self._settle_lease(s, lease, trial, self._recorded_indices(s, trial_id),
-                                       now, extend_lease_seconds)
+                    self._settle_lease(s, lease, self._recorded_indices(s, trial_id), now,
+                                       extend_lease_seconds)
                 return "recorded"
 
         try:
