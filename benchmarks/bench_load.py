@@ -40,7 +40,8 @@ commit (each pull and report its own transaction) for a before/after in one sess
 ``--execution-seconds S`` makes every execution take S s on the robot, and
 ``--gp-campaigns 10 --trials 500`` gives the "10 campaigns of 500 trials" case, whose figure
 is ``job_wait_while_budget_left_ms``: how long idle agents waited for a job while some
-campaign could still queue trials (p50/p99/max, and how many waits exceeded 1 s).
+campaign could still queue trials (p50/p99/max, how many waits exceeded 1 s, and how many
+of those the server owed a job for more than 1 s: ``owed_seconds``).
 ``--skip-unloaded`` leaves out parts 1 and 3; ``--py-spy PATH`` records a sampling profile of
 the server during the load phase (collapsed stacks of the GIL holder, ``--profile-out``).
 
@@ -61,6 +62,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from bench_zenoh import round_trips, zenoh_baseline
 from sqlalchemy import event
 
@@ -104,21 +106,52 @@ def proposal_latency(trials: list[Any], strategies: dict[int, str]) -> dict[str,
     return out
 
 
-def job_waits(waits: list[list[float]], trials: list[Any]) -> dict[str, Any]:
+def owed_seconds(start: float, end: float, trials: list[Any], budget: int,
+                 step: float = 0.05) -> float:
+    """Of a wait from ``start`` to ``end`` (Unix s), the seconds during which the server owed
+    the agent a job: some campaign still had budget to propose and fewer than ``IN_FLIGHT``
+    trials queued or running (so it could queue one, and had not yet). The rest of the wait
+    is the campaigns' own limit: every campaign with budget left already had its
+    ``parallel_trials`` in flight on other agents, so there was nothing to hand out."""
+    t = np.arange(start, end, step)
+    if len(t) == 0:
+        return 0.0
+    owed = np.zeros(len(t), dtype=bool)
+    by_campaign: dict[int, list[Any]] = {}
+    for row in trials:
+        by_campaign.setdefault(int(row[0]), []).append(row)
+    for rows in by_campaign.values():
+        created = np.array([as_utc(r[2]).timestamp() for r in rows])
+        done = np.array([np.inf if r[3] is None else as_utc(r[3]).timestamp() for r in rows])
+        n_created = (created[:, None] <= t).sum(axis=0)
+        in_flight = n_created - (done[:, None] <= t).sum(axis=0)
+        owed |= (n_created < budget) & (in_flight < IN_FLIGHT)
+    return float(owed.sum() * step)
+
+
+def job_waits(waits: list[list[float]], trials: list[Any], budget: int) -> dict[str, Any]:
     """How long idle agents waited for a job (ms), counting the waits that ended before the
     last trial of all campaigns was queued: until then some campaign still had budget to
-    propose, so a wait was the server's doing (afterwards there is nothing left to hand out)."""
-    last_queued = max(as_utc(r[2]) for r in trials).timestamp()
+    propose. ``over_1_s`` counts those over 1 s as the issue words its floor;
+    ``over_1_s_owed`` those in which the server owed a job for more than 1 s
+    (:func:`owed_seconds`): near the end, when fewer campaigns are left than agents / 8, the
+    agents outnumber the trials the campaigns allow in flight, and they wait for a running
+    trial to complete, whatever the server does."""
+    last_queued = max(as_utc(r[2]).timestamp() for r in trials)
     counted = [(end, w) for end, w in waits if end <= last_queued]
     if len(counted) < 2:
         return {"n": len(counted)}
     first = min(end - w for end, w in waits)
-    long = sorted((round(end - w - first, 1), round(w, 2)) for end, w in counted if w > 1.0)
+    long = sorted((round(end - w - first, 1), round(w, 2),
+                   round(owed_seconds(end - w, end, trials, budget), 2))
+                  for end, w in counted if w > 1.0)
     return {**percentiles([w for _, w in counted]),
             "max": round(max(w for _, w in counted) * 1000, 1),
-            "over_1_s": len(long), "all_waits": len(waits),
-            # when each long wait began (s after the first agent's) and how long it was (s)
-            "over_1_s_began_at_s_and_lasted_s": long[:50]}
+            "over_1_s": len(long), "over_1_s_owed": sum(o > 1.0 for *_, o in long),
+            "all_waits": len(waits),
+            # when each long wait began (s after the first agent's), how long it was (s) and
+            # for how much of it the server owed a job (s)
+            "over_1_s_began_at_lasted_owed_s": long[:50]}
 
 
 def load(fleet: Fleet, args: argparse.Namespace) -> dict[str, Any]:
@@ -162,7 +195,7 @@ def load(fleet: Fleet, args: argparse.Namespace) -> dict[str, Any]:
         },
         "server_peak_rss_mib": round(run.server_peak_rss_mib, 1),
         "proposal_latency_ms": proposal_latency(trials, strategies),
-        "job_wait_while_budget_left_ms": job_waits(merged["job_wait"], trials),
+        "job_wait_while_budget_left_ms": job_waits(merged["job_wait"], trials, args.trials),
     }
 
 
