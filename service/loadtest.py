@@ -411,8 +411,10 @@ def sampling_profile(py_spy: str | None, pid: int, output: Path | None) -> Itera
         raise ValueError("a py-spy profile needs an output path")
     output.parent.mkdir(parents=True, exist_ok=True)
     spy = subprocess.Popen(
+        # --subprocesses: the engine process and the proposal workers too (each stack's first
+        # frame names its process)
         [py_spy, "record", "--pid", str(pid), "--rate", "250", "--format", "raw", "--gil",
-         "--output", str(output)],
+         "--subprocesses", "--output", str(output)],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )
     try:

@@ -161,6 +161,7 @@ _STORED_EXECUTION = select(_EXECUTIONS.c.metrics, _EXECUTIONS.c.agent).where(
 )
 
 _INSERT_LEASE = insert(_LEASES)
+_INSERT_TRIALS = insert(_TRIALS).returning(*_TRIALS.c, sort_by_parameter_order=True)
 _INSERT_EXECUTION = insert(_EXECUTIONS)
 
 # The report's one read: its trial (locked: lock order campaign -> trial -> lease), the
@@ -916,22 +917,22 @@ class SqlStore(Store):
                         continue  # the same θ twice at once would only double its cost
                     taken.add(key)
                     fresh.append((list(key), dict(params), ei_k))
-                added: list[TrialModel] = []
-                for k, (theta, params, ei_k) in enumerate(fresh[:room]):
-                    m = TrialModel(
-                        campaign_id=campaign_id, seq=int(last_seq) + k + 1,
-                        theta=[float(x) for x in theta], params=dict(params), state="queued",
-                        dropped=False, created_at=now, updated_at=now,
-                        executions_target=executions, racing=executions is not None,
-                        proposal_ei=ei_k,
-                    )
-                    s.add(m)
-                    added.append(m)
-                if added and c.status == "pending":
+                new = [
+                    {"campaign_id": campaign_id, "seq": int(last_seq) + k + 1, "theta": theta,
+                     "params": params, "state": "queued", "dropped": False, "created_at": now,
+                     "updated_at": now, "executions_target": executions,
+                     "racing": executions is not None, "proposal_ei": ei_k}
+                    for k, (theta, params, ei_k) in enumerate(fresh[:room])
+                ]
+                if not new:
+                    return []
+                # One Core INSERT ... RETURNING for the lot: ORM units of work were a fifth
+                # of the engine process's CPU under load.
+                added = s.execute(_INSERT_TRIALS, new).all()
+                if c.status == "pending":
                     c.status = "running"
                     c.updated_at = now
-                s.flush()
-                return [_trial_row(m, 0) for m in added]
+                return [_trial_row(m, 0) for m in sorted(added, key=lambda r: r.seq)]
 
         return self._retry(tx)
 
