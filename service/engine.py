@@ -894,6 +894,8 @@ class Engine:
         """Group commit of the pulls and reports this thread makes inside the block
         (``Store.batch``; ``service.group_commit``): their results may be sent only after it
         has exited normally."""
+        local = self._local
+        local.in_batch, local.wake_after_batch = True, False
         try:
             with self.store.batch():
                 yield
@@ -903,6 +905,20 @@ class Engine:
             with self._seen_lock:
                 self._seen.clear()
             raise
+        finally:
+            local.in_batch = False
+        # Committed: now a worker woken by a report of the batch sees it (an engine process
+        # reads the database on another connection; woken before the commit, its step could
+        # miss the completion and refill only at the next tick).
+        if local.wake_after_batch:
+            self.wake()
+
+    def _wake_when_committed(self) -> None:
+        """``wake``, or inside this thread's ``batch()`` once it has committed."""
+        if getattr(self._local, "in_batch", False):
+            self._local.wake_after_batch = True
+        else:
+            self.wake()
 
     def pull_job(self, request: JobRequest) -> wire.Job | None:
         """Lease the next job the requesting agent can run, or None.
@@ -977,8 +993,8 @@ class Engine:
             )
         if status != "duplicate":
             # recorded: the trial may have completed; conflict: it may have been re-run or
-            # dropped. Either way let the worker refill now.
-            self.wake()
+            # dropped. Either way let the worker refill now (once this is committed).
+            self._wake_when_committed()
         # After a failure (rare: one extra read), the agent learns whether its job goes on.
         active = None if result.failure is None else self.store.get_lease(result.job_id).active
         return ResultAck(job_id=result.job_id, trial_id=result.trial_id, index=result.index,

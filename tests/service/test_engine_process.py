@@ -212,3 +212,52 @@ def test_the_engine_process_setting(monkeypatch: pytest.MonkeyPatch, tmp_path: P
     monkeypatch.setenv("APETUNE_ENGINE_PROCESS", "sometimes")
     with pytest.raises(ValueError, match=r"engine_process: .*valid boolean"):
         build_settings()
+
+
+class _Observer:
+    """A worker that only watches its wake-ups: what another connection (the engine process's)
+    sees of the reported trial at each one."""
+
+    def __init__(self, db_url: str) -> None:
+        self.other = SqlStore(db_url)
+        self.trial_id: int | None = None
+        self.seen: list[int] = []
+
+    running = True
+
+    def start(self) -> None: ...
+
+    def stop(self, timeout: float = 10.0) -> None: ...
+
+    def wake(self) -> None:
+        if self.trial_id is not None:
+            self.seen.append(len(self.other.list_executions(self.trial_id)))
+
+
+def test_a_report_in_a_group_commit_wakes_the_engine_process_after_the_commit(
+    db_url: str, settings: Settings,
+) -> None:
+    """The engine process reads the database on its own connection: woken before the batch
+    commits, its step could miss the completion and refill only at its next tick."""
+    observer = _Observer(db_url)
+    store = SqlStore(db_url)
+    engine = Engine(store, settings, worker=observer)
+    try:
+        engine.create_campaign(SPEC)
+        engine.step()  # queues the first trials (inline: this is not the worker's thread)
+        for batched in (True, False):
+            job = engine.pull_job(ROBOT.request)
+            assert job is not None
+            observer.trial_id, observer.seen = int(job.trial_id), []
+            report = execution_result(job.job_id, job.trial_id, 0, {
+                "sse": 0.2, "ape": 0.1, "sol": -5.0, "aol": -0.1, "n_obs": 50}, ROBOT.name)
+            if batched:
+                with engine.batch():
+                    engine.report_execution(report)
+                    assert observer.seen == []  # not before the commit
+            else:
+                engine.report_execution(report)  # its own transaction, committed on return
+            assert observer.seen == [1]
+    finally:
+        observer.other.close()
+        store.close()
