@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import random
+import re
 import time
 from typing import Any
 
@@ -97,6 +98,38 @@ def test_rebuild_without_pending_reproposes_lost_points() -> None:
     # a and c were asked but never stored: a rebuild offers them again, in stream order
     rebuilt = rebuild("random", 5, live.history)
     assert [p.tolist() for p in rebuilt.ask(3)] == [a.tolist(), c.tolist(), live.ask()[0].tolist()]
+
+
+def test_rebuild_checks_a_history_as_tell_checks_each_pair() -> None:
+    # rebuild checks the whole history at once; it must keep exactly what telling each pair keeps
+    rng = np.random.default_rng(0)
+    history: list[tuple[Any, Any]] = [(list(x), float(y)) for x, y in
+                                      zip(rng.uniform(-1, 1, (20, DIM)), rng.normal(size=20),
+                                          strict=True)]
+    history += [([1.0 + 1e-10] * DIM, 3), (np.full(DIM, -1.0, dtype=np.float32), np.float32(0.5))]
+    told = make_strategy("random", 1)
+    for theta, value in history:
+        told.tell(theta, value)
+    rebuilt = rebuild("random", 1, history)
+    assert [(x.tolist(), y) for x, y in rebuilt.history] == [
+        (x.tolist(), y) for x, y in told.history]
+    assert all(type(y) is float for _, y in rebuilt.history)
+    assert rebuild("random", 1, []).history == []
+
+
+@pytest.mark.parametrize("bad", [
+    ([0.0] * (DIM - 1), 1.0), ([[0.0] * DIM], 1.0), ([0.0] * (DIM - 1) + [float("nan")], 1.0),
+    ([0.0] * (DIM - 1) + [1.5], 1.0), (["x"] * DIM, 1.0), ([0.0] * DIM, True),
+    ([0.0] * DIM, float("inf")), ([0.0] * DIM, "1.0"), ([0.0] * DIM, 1 + 2j),
+    ([0.0] * DIM, 10**400),
+], ids=["short", "nested", "nan", "outside", "text", "bool", "inf", "text-value", "complex",
+        "huge"])
+def test_rebuild_refuses_an_invalid_pair_as_tell_does(bad: tuple[Any, Any]) -> None:
+    good = [([0.1] * DIM, 1.0)] * 3
+    with pytest.raises((ValueError, TypeError, OverflowError)) as told:
+        make_strategy("random", 0).tell(*bad)
+    with pytest.raises(type(told.value), match=re.escape(str(told.value))):
+        rebuild("random", 0, [*good, bad, *good])
 
 
 def test_random_point_k_is_draw_k_of_the_seeded_stream() -> None:

@@ -224,8 +224,15 @@ class Strategy(ABC):
     ) -> Strategy:
         """A strategy that has been told ``history`` and has ``pending`` outstanding."""
         strategy = cls(seed=seed, dim=dim, **options)
-        for theta, value in history:
-            strategy.tell(theta, value)
+        pairs = list(history)
+        told = strategy._checked_history(pairs)
+        if told is None:
+            # Something in it is invalid: tell pair by pair, so the error names it as tell does.
+            for theta, value in pairs:
+                strategy.tell(theta, value)
+        else:
+            strategy._told_x.extend(told[0])
+            strategy._told_y.extend(told[1])
         for theta in pending:
             strategy._pending.append(strategy._check_theta(theta))
         return strategy
@@ -263,6 +270,31 @@ class Strategy(ABC):
         if np.any(x < LOWER - SAME_POINT_TOL) or np.any(x > UPPER + SAME_POINT_TOL):
             raise ValueError(f"theta must lie in [{LOWER}, {UPPER}]^{self._dim}, got {x.tolist()}")
         return np.clip(x, LOWER, UPPER)
+
+    def _checked_history(self, pairs: list[tuple[Sequence[float] | np.ndarray, float]]
+                         ) -> tuple[list[np.ndarray], list[float]] | None:
+        """``pairs`` checked as :meth:`tell` checks one, all at once: the thetas (dim,) clipped
+        into the box and the values as floats, or None if any pair is invalid. The engine
+        rebuilds a campaign's strategy from every trial before each refill, and one tell per
+        trial was a tenth of its time under load (bench_load)."""
+        if type(self).tell is not Strategy.tell:
+            return None  # a subclass that tells differently is told one pair at a time
+        if not pairs:
+            return [], []
+        values = [v for _, v in pairs]
+        if any(isinstance(v, bool | complex | np.complexfloating)
+               or not isinstance(v, int | float | np.number) for v in values):
+            return None
+        try:
+            y = np.array(values, dtype=np.float64)
+            x = np.array([theta for theta, _ in pairs], dtype=np.float64)
+        except (TypeError, ValueError, OverflowError):
+            return None  # ragged, not numbers, or too large
+        if (x.shape != (len(pairs), self._dim) or not np.isfinite(x).all()
+                or not np.isfinite(y).all()
+                or (x < LOWER - SAME_POINT_TOL).any() or (x > UPPER + SAME_POINT_TOL).any()):
+            return None
+        return list(np.clip(x, LOWER, UPPER)), y.tolist()
 
     def _remove_pending(self, x: np.ndarray) -> bool:
         for i, p in enumerate(self._pending):
