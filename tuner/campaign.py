@@ -325,8 +325,12 @@ class Campaign:
     def _note_ei(self, s: strategies.Strategy) -> float | None:
         """Record EI / |best raw| of the proposal just made, if the strategy reports one."""
         pred = getattr(s, "last_prediction", None)
+        if self.stop is None or pred is None:
+            return None
+        # only now: best() scores every record, and most campaigns have no stop rule (at
+        # 1,000 trials it was more than half of a random campaign's refill)
         best = self.best()
-        if self.stop is None or pred is None or best is None:
+        if best is None:
             return None
         nodes, weights = pred
         best_raw = best.raw(self._objective)
