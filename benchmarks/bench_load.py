@@ -79,10 +79,14 @@ from service.loadtest import (
 )
 from service.storage import WILDCARD, NewCampaign, SqlStore
 
+#: Each campaign's parallel_trials unless --in-flight says otherwise. With 10 campaigns and 50
+#: agents, 80 trials in flight leave 30 queued when every agent holds one: the reserve a burst
+#: of completions draws on before the refills' proposals are in.
 IN_FLIGHT = 8
 
 
-def proposal_latency(trials: list[Any], strategies: dict[int, str]) -> dict[str, Any]:
+def proposal_latency(trials: list[Any], strategies: dict[int, str],
+                     in_flight: int = IN_FLIGHT) -> dict[str, Any]:
     """Per campaign: completion that made room → refill trial created, in ms."""
     out: dict[str, Any] = {}
     by_campaign: dict[int, list[Any]] = {}
@@ -92,7 +96,7 @@ def proposal_latency(trials: list[Any], strategies: dict[int, str]) -> dict[str,
         completions = sorted(as_utc(r[3]) for r in rows if r[3] is not None)
         waits = []
         for r in rows:
-            if r[1] <= IN_FLIGHT:  # queued with the campaign, not a refill
+            if r[1] <= in_flight:  # queued with the campaign, not a refill
                 continue
             created = as_utc(r[2])
             before = [c for c in completions if c <= created]
@@ -107,9 +111,9 @@ def proposal_latency(trials: list[Any], strategies: dict[int, str]) -> dict[str,
 
 
 def owed_seconds(start: float, end: float, trials: list[Any], budget: int,
-                 step: float = 0.05) -> float:
+                 step: float = 0.05, parallel: int = IN_FLIGHT) -> float:
     """Of a wait from ``start`` to ``end`` (Unix s), the seconds during which the server owed
-    the agent a job: some campaign still had budget to propose and fewer than ``IN_FLIGHT``
+    the agent a job: some campaign still had budget to propose and fewer than ``parallel``
     trials queued or running (so it could queue one, and had not yet). The rest of the wait
     is the campaigns' own limit: every campaign with budget left already had its
     ``parallel_trials`` in flight on other agents, so there was nothing to hand out."""
@@ -125,25 +129,26 @@ def owed_seconds(start: float, end: float, trials: list[Any], budget: int,
         done = np.array([np.inf if r[3] is None else as_utc(r[3]).timestamp() for r in rows])
         n_created = (created[:, None] <= t).sum(axis=0)
         in_flight = n_created - (done[:, None] <= t).sum(axis=0)
-        owed |= (n_created < budget) & (in_flight < IN_FLIGHT)
+        owed |= (n_created < budget) & (in_flight < parallel)
     return float(owed.sum() * step)
 
 
-def job_waits(waits: list[list[float]], trials: list[Any], budget: int) -> dict[str, Any]:
+def job_waits(waits: list[list[float]], trials: list[Any], budget: int,
+              in_flight: int = IN_FLIGHT) -> dict[str, Any]:
     """How long idle agents waited for a job (ms), counting the waits that ended before the
     last trial of all campaigns was queued: until then some campaign still had budget to
     propose. ``over_1_s`` counts those over 1 s as the issue words its floor;
     ``over_1_s_owed`` those in which the server owed a job for more than 1 s
-    (:func:`owed_seconds`): near the end, when fewer campaigns are left than agents / 8, the
-    agents outnumber the trials the campaigns allow in flight, and they wait for a running
-    trial to complete, whatever the server does."""
+    (:func:`owed_seconds`): near the end, when fewer campaigns are left than agents /
+    ``in_flight``, the agents outnumber the trials the campaigns allow in flight, and they
+    wait for a running trial to complete, whatever the server does."""
     last_queued = max(as_utc(r[2]).timestamp() for r in trials)
     counted = [(end, w) for end, w in waits if end <= last_queued]
     if len(counted) < 2:
         return {"n": len(counted)}
     first = min(end - w for end, w in waits)
     long = sorted((round(end - w - first, 1), round(w, 2),
-                   round(owed_seconds(end - w, end, trials, budget), 2))
+                   round(owed_seconds(end - w, end, trials, budget, parallel=in_flight), 2))
                   for end, w in counted if w > 1.0)
     return {**percentiles([w for _, w in counted]),
             "max": round(max(w for _, w in counted) * 1000, 1),
@@ -159,7 +164,7 @@ def load(fleet: Fleet, args: argparse.Namespace) -> dict[str, Any]:
     for k in range(args.campaigns):
         strategy = "gp-bo" if k < args.gp_campaigns else "random"
         cid = fleet.campaign(name=f"load-{k}", strategy=strategy, seed=k, budget=args.trials,
-                             executions_per_trial=EXECUTIONS, parallel_trials=IN_FLIGHT)
+                             executions_per_trial=EXECUTIONS, parallel_trials=args.in_flight)
         strategies[cid] = strategy
     cids = list(strategies)
     kind = fleet.db_url.split(":")[0].split("+")[0]
@@ -178,7 +183,7 @@ def load(fleet: Fleet, args: argparse.Namespace) -> dict[str, Any]:
         "agent_processes": args.processes,
         "campaigns": {"total": args.campaigns, "gp-bo": args.gp_campaigns,
                       "trials_each": args.trials, "executions_per_trial": EXECUTIONS,
-                      "in_flight_each": IN_FLIGHT},
+                      "in_flight_each": args.in_flight},
         "wall_s": round(run.wall_s, 2),
         **check,
         "pull_job_ms": percentiles(merged["pull_job"]),
@@ -194,8 +199,9 @@ def load(fleet: Fleet, args: argparse.Namespace) -> dict[str, Any]:
             for role, cpu in sorted(run.cpu_s_by_role.items())
         },
         "server_peak_rss_mib": round(run.server_peak_rss_mib, 1),
-        "proposal_latency_ms": proposal_latency(trials, strategies),
-        "job_wait_while_budget_left_ms": job_waits(merged["job_wait"], trials, args.trials),
+        "proposal_latency_ms": proposal_latency(trials, strategies, args.in_flight),
+        "job_wait_while_budget_left_ms": job_waits(merged["job_wait"], trials, args.trials,
+                                                   args.in_flight),
     }
 
 
@@ -276,6 +282,8 @@ def main() -> None:
     parser.add_argument("--campaigns", type=int, default=10)
     parser.add_argument("--gp-campaigns", type=int, default=2, help="of them gp-bo")
     parser.add_argument("--trials", type=int, default=60, help="trials per campaign")
+    parser.add_argument("--in-flight", type=int, default=IN_FLIGHT,
+                        help="each campaign's parallel_trials")
     parser.add_argument("--rtt-trials", type=int, default=100, help="trials of the RTT run")
     parser.add_argument("--store-trials", type=int, default=300,
                         help="trials of the store-alone run")
@@ -296,6 +304,8 @@ def main() -> None:
     args = parser.parse_args()
     if args.execution_seconds < 0:
         parser.error("--execution-seconds must be >= 0")
+    if args.in_flight < 1:
+        parser.error("--in-flight must be >= 1")
     if args.py_spy is not None and shutil.which(args.py_spy) is None:
         parser.error(f"--py-spy: no executable {args.py_spy!r}")
     kinds = ["sqlite", "postgres"] if args.db == "both" else [args.db]
