@@ -78,6 +78,17 @@ def stream_draws(seed: int, stream: int, n: int, dim: int) -> np.ndarray:
     return np.concatenate(blocks)[:n]
 
 
+def _is_value_type(value: Any) -> bool:
+    """Whether ``tell`` takes ``value``'s type: an int, float or numpy number, not a bool."""
+    return not isinstance(value, bool) and isinstance(value, int | float | np.number)
+
+
+def _outside_box(x: np.ndarray) -> bool:
+    """Whether any coordinate of ``x`` (any shape) lies outside [LOWER, UPPER] by more than
+    ``SAME_POINT_TOL`` (closer ones are clipped in: a θ read back from a database)."""
+    return bool(np.any(x < LOWER - SAME_POINT_TOL) or np.any(x > UPPER + SAME_POINT_TOL))
+
+
 def used_mask(candidates: np.ndarray, used: np.ndarray) -> np.ndarray:
     """For candidates (k, dim) and used points (m, dim): bool (k,), True if within tolerance."""
     if used.shape[0] == 0 or candidates.shape[0] == 0:
@@ -196,7 +207,7 @@ class Strategy(ABC):
     def tell(self, theta: Sequence[float] | np.ndarray, value: float) -> None:
         """Record model-space ``value`` (finite, lower is better) for ``theta`` (dim,)."""
         x = self._check_theta(theta)
-        if isinstance(value, bool) or not isinstance(value, int | float | np.number):
+        if not _is_value_type(value):
             raise ValueError(f"value must be a finite float, got {value!r}")
         v = float(value)
         if not math.isfinite(v):
@@ -267,7 +278,7 @@ class Strategy(ABC):
             raise ValueError(f"theta must have shape ({self._dim},), got {x.shape}")
         if not np.all(np.isfinite(x)):
             raise ValueError(f"theta must be finite, got {x.tolist()}")
-        if np.any(x < LOWER - SAME_POINT_TOL) or np.any(x > UPPER + SAME_POINT_TOL):
+        if _outside_box(x):
             raise ValueError(f"theta must lie in [{LOWER}, {UPPER}]^{self._dim}, got {x.tolist()}")
         return np.clip(x, LOWER, UPPER)
 
@@ -282,8 +293,8 @@ class Strategy(ABC):
         if not pairs:
             return [], []
         values = [v for _, v in pairs]
-        if any(isinstance(v, bool | complex | np.complexfloating)
-               or not isinstance(v, int | float | np.number) for v in values):
+        # a numpy complex passes tell's type check; one pair at a time, tell decides on it
+        if any(not _is_value_type(v) or isinstance(v, np.complexfloating) for v in values):
             return None
         try:
             y = np.array(values, dtype=np.float64)
@@ -291,8 +302,7 @@ class Strategy(ABC):
         except (TypeError, ValueError, OverflowError):
             return None  # ragged, not numbers, or too large
         if (x.shape != (len(pairs), self._dim) or not np.isfinite(x).all()
-                or not np.isfinite(y).all()
-                or (x < LOWER - SAME_POINT_TOL).any() or (x > UPPER + SAME_POINT_TOL).any()):
+                or not np.isfinite(y).all() or _outside_box(x)):
             return None
         return list(np.clip(x, LOWER, UPPER)), y.tolist()
 
