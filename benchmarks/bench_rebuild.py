@@ -23,17 +23,15 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import subprocess
 import sys
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
 
 import numpy as np
+from bench_command import median_ms
 
 from tuner.campaign import AskRequest, ask_from_rows
 from tuner.strategies import rebuild
@@ -51,15 +49,6 @@ def pair_by_pair() -> Iterator[None]:
         yield
     finally:
         Strategy._checked_history = checked  # type: ignore[method-assign]
-
-
-def median_ms(fn: Callable[[], Any], repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1000 * statistics.median(times)
 
 
 def request(n: int, rng: np.random.Generator) -> AskRequest:
