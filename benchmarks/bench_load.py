@@ -85,18 +85,23 @@ from service.storage import WILDCARD, NewCampaign, SqlStore
 IN_FLIGHT = 8
 
 
+def by_campaign(trials: list[Any]) -> dict[int, list[Any]]:
+    """``check_database``'s trial rows (campaign id first) grouped by campaign id."""
+    out: dict[int, list[Any]] = {}
+    for row in trials:
+        out.setdefault(int(row[0]), []).append(row)
+    return out
+
+
 def proposal_latency(trials: list[Any], strategies: dict[int, str],
-                     in_flight: int = IN_FLIGHT) -> dict[str, Any]:
+                     parallel_trials: int = IN_FLIGHT) -> dict[str, Any]:
     """Per campaign: completion that made room → refill trial created, in ms."""
     out: dict[str, Any] = {}
-    by_campaign: dict[int, list[Any]] = {}
-    for row in trials:
-        by_campaign.setdefault(int(row[0]), []).append(row)
-    for cid, rows in sorted(by_campaign.items()):
+    for cid, rows in sorted(by_campaign(trials).items()):
         completions = sorted(as_utc(r[3]) for r in rows if r[3] is not None)
         waits = []
         for r in rows:
-            if r[1] <= in_flight:  # queued with the campaign, not a refill
+            if r[1] <= parallel_trials:  # queued with the campaign, not a refill
                 continue
             created = as_utc(r[2])
             before = [c for c in completions if c <= created]
@@ -111,9 +116,9 @@ def proposal_latency(trials: list[Any], strategies: dict[int, str],
 
 
 def owed_seconds(start: float, end: float, trials: list[Any], budget: int,
-                 step: float = 0.05, parallel: int = IN_FLIGHT) -> float:
+                 step: float = 0.05, parallel_trials: int = IN_FLIGHT) -> float:
     """Of a wait from ``start`` to ``end`` (Unix s), the seconds during which the server owed
-    the agent a job: some campaign still had budget to propose and fewer than ``parallel``
+    the agent a job: some campaign still had budget to propose and fewer than ``parallel_trials``
     trials queued or running (so it could queue one, and had not yet). The rest of the wait
     is the campaigns' own limit: every campaign with budget left already had its
     ``parallel_trials`` in flight on other agents, so there was nothing to hand out."""
@@ -121,26 +126,23 @@ def owed_seconds(start: float, end: float, trials: list[Any], budget: int,
     if len(t) == 0:
         return 0.0
     owed = np.zeros(len(t), dtype=bool)
-    by_campaign: dict[int, list[Any]] = {}
-    for row in trials:
-        by_campaign.setdefault(int(row[0]), []).append(row)
-    for rows in by_campaign.values():
+    for rows in by_campaign(trials).values():
         created = np.array([as_utc(r[2]).timestamp() for r in rows])
         done = np.array([np.inf if r[3] is None else as_utc(r[3]).timestamp() for r in rows])
         n_created = (created[:, None] <= t).sum(axis=0)
         in_flight = n_created - (done[:, None] <= t).sum(axis=0)
-        owed |= (n_created < budget) & (in_flight < parallel)
+        owed |= (n_created < budget) & (in_flight < parallel_trials)
     return float(owed.sum() * step)
 
 
 def job_waits(waits: list[list[float]], trials: list[Any], budget: int,
-              in_flight: int = IN_FLIGHT) -> dict[str, Any]:
+              parallel_trials: int = IN_FLIGHT) -> dict[str, Any]:
     """How long idle agents waited for a job (ms), counting the waits that ended before the
     last trial of all campaigns was queued: until then some campaign still had budget to
     propose. ``over_1_s`` counts those over 1 s as the issue words its floor;
     ``over_1_s_owed`` those in which the server owed a job for more than 1 s
     (:func:`owed_seconds`): near the end, when fewer campaigns are left than agents /
-    ``in_flight``, the agents outnumber the trials the campaigns allow in flight, and they
+    ``parallel_trials``, the agents outnumber the trials the campaigns allow in flight, and they
     wait for a running trial to complete, whatever the server does."""
     last_queued = max(as_utc(r[2]).timestamp() for r in trials)
     counted = [(end, w) for end, w in waits if end <= last_queued]
@@ -148,7 +150,8 @@ def job_waits(waits: list[list[float]], trials: list[Any], budget: int,
         return {"n": len(counted)}
     first = min(end - w for end, w in waits)
     long = sorted((round(end - w - first, 1), round(w, 2),
-                   round(owed_seconds(end - w, end, trials, budget, parallel=in_flight), 2))
+                   round(owed_seconds(end - w, end, trials, budget,
+                                      parallel_trials=parallel_trials), 2))
                   for end, w in counted if w > 1.0)
     return {**percentiles([w for _, w in counted]),
             "max": round(max(w for _, w in counted) * 1000, 1),
