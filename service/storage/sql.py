@@ -932,7 +932,9 @@ class SqlStore(Store):
                 if c.status == "pending":
                     c.status = "running"
                     c.updated_at = now
-                return [_trial_row(m, 0) for m in sorted(added, key=lambda r: r.seq)]
+                # in seq order: RETURNING rows come in the parameters' order
+                # (sort_by_parameter_order), and the parameters are in seq order
+                return [_trial_row(m, 0) for m in added]
 
         return self._retry(tx)
 
