@@ -101,7 +101,7 @@ import logging
 import math
 import threading
 import unicodedata
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
@@ -138,6 +138,7 @@ from service.storage import (
     NotFound,
     Store,
     TrialCounts,
+    TrialHistory,
     TrialRow,
     UnknownJob,
 )
@@ -175,6 +176,10 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
+
+_Proposals = tuple[list[tuple[list[float], dict[str, Any]]], list[float | None], str | None]
+"""An ask's answer: (θ, physical parameters) of each proposal, the EI of each, and why the
+campaign stopped (None: it did not)."""
 
 _JOB_SEED_KEY = 0x4A4F42  # "JOB": keeps job seeds apart from the strategies' own streams
 _VALIDATION_SEED_KEY = 0x56414C  # "VAL": a validation's seed, apart from the tuning jobs'
@@ -661,18 +666,30 @@ class Engine:
     def _propose(self, c: CampaignRow) -> None:
         """Top campaign ``c`` up to ``parallel_trials`` in flight, from the rows as stored now."""
         # One read for the whole decision: with two reads, a trial completing between them
-        # was in neither, and a deterministic strategy proposed its θ again.
-        trials = self.store.list_trials(c.id, order="completion")
-        done = [t for t in trials if t.state == "completed"]
-        in_flight = [t for t in trials if t.state in ("queued", "leased")]
-        last_seq = max((t.seq for t in trials), default=0)
+        # was in neither, and a deterministic strategy proposed its θ again. A fixed-executions
+        # campaign reads only what its rebuild uses (Store.trial_history); an adaptive one
+        # needs the whole rows (its records carry every execution).
+        if _policy(c).adaptive:
+            trials = self.store.list_trials(c.id, order="completion")
+            done = [t for t in trials if t.state == "completed"]
+            in_flight = [t for t in trials if t.state in ("queued", "leased")]
+            last_seq = max((t.seq for t in trials), default=0)
+            n_done, n_in_flight = len(done), len(in_flight)
+            history: TrialHistory | None = None
+        else:
+            history = self.store.trial_history(c.id)
+            n_done, n_in_flight, last_seq = len(history.told), len(history.pending), \
+                history.last_seq
         # The baseline trial is run on top of the budget.
         total = c.budget + (1 if c.baseline is not None else 0)
-        room = min(c.parallel_trials - len(in_flight), total - len(done) - len(in_flight))
+        room = min(c.parallel_trials - n_in_flight, total - n_done - n_in_flight)
         if room <= 0:
             return
         try:
-            proposals, eis, stopped = self._ask(c, done, in_flight, room)
+            if history is None:
+                proposals, eis, stopped = self._ask_adaptive(c, done, in_flight, room)
+            else:
+                proposals, eis, stopped = self._ask(c, history, room)
         except TransientProposalError:
             return  # the next tick asks again
         except Exception as exc:
@@ -685,7 +702,7 @@ class Engine:
             return
         if stopped is not None and not proposals:
             # The stop rule fired: finish once the trials in flight are in.
-            if not in_flight and self.store.set_campaign_status(
+            if not n_in_flight and self.store.set_campaign_status(
                 c.id, "completed", expect=ACTIVE_STATUSES, now=self._clock(),
                 stop_reason=stopped,
             ):
@@ -764,34 +781,38 @@ class Engine:
             drop_untrusted=bool(c.options.get("drop_untrusted", False)),
         )
 
-    def _ask(
-        self, c: CampaignRow, done: list[TrialRow], in_flight: list[TrialRow], n: int
-    ) -> tuple[list[tuple[list[float], dict[str, Any]]], list[float | None], str | None]:
-        """Up to ``n`` proposals, the EI of each (stop rule), and why the campaign stopped."""
+    def _ask(self, c: CampaignRow, history: TrialHistory, n: int) -> _Proposals:
+        """A fixed-executions campaign's ``n`` proposals from its told history: up to ``n``
+        proposals, the EI of each (stop rule), and why the campaign stopped."""
+        thetas, eis, stopped = self._ask_rows(c, self._ask_request(c, history, n))
+        return self._physical(c, thetas), eis, stopped
+
+    def _ask_adaptive(self, c: CampaignRow, done: list[TrialRow], in_flight: list[TrialRow],
+                      n: int) -> _Proposals:
+        """:meth:`_ask` for an adaptive-executions campaign (records with every execution)."""
+        tuner = self._tuner(c, done, in_flight)
+        return self._physical(c, tuner.ask(n)), list(tuner.last_ei), tuner.stopped
+
+    @staticmethod
+    def _physical(c: CampaignRow, thetas: Iterable[Sequence[float]]
+                  ) -> list[tuple[list[float], dict[str, Any]]]:
         # The one place a trial's θ becomes physical parameters: stored with the trial, sent
         # with every job, run by the agent as they are.
         space = SYSTEMS.get(c.system).space
-        if _policy(c).adaptive:
-            tuner = self._tuner(c, done, in_flight)
-            thetas, eis, stopped = tuner.ask(n), list(tuner.last_ei), tuner.stopped
-        else:
-            thetas, eis, stopped = self._ask_rows(c, self._ask_request(c, done, in_flight, n))
-        proposals = [([float(x) for x in theta], space.to_physical(theta)) for theta in thetas]
-        return proposals, eis, stopped
+        return [([float(x) for x in theta], space.to_physical(np.asarray(theta)))
+                for theta in thetas]
 
-    def _ask_request(self, c: CampaignRow, done: list[TrialRow], in_flight: list[TrialRow],
-                     n: int) -> AskRequest:
+    def _ask_request(self, c: CampaignRow, history: TrialHistory, n: int) -> AskRequest:
         """A fixed-executions campaign's ask, as plain values (``tuner.campaign.AskRequest``)."""
         stop = c.options.get("stop")
         return AskRequest(
             c.objective, c.strategy, c.seed, c.budget, SYSTEMS.get(c.system).space.dim,
-            rows=[(list(t.theta), dict(t.metrics), t.dropped) for t in done],
-            pending=[list(t.theta) for t in in_flight], n=n,
+            rows=history.told, pending=history.pending, n=n,
             baseline=None if c.baseline is None else list(c.baseline),
             warm_start=[list(w) for w in c.options.get("warm_start", ())],
             drop_untrusted=bool(c.options.get("drop_untrusted", False)),
             strategy_options=dict(c.strategy_options), stop=dict(stop) if stop else None,
-            ei_trace=_ei_trace(done + in_flight),
+            ei_trace=history.ei_trace,
         )
 
     def _ask_rows(self, c: CampaignRow, req: AskRequest

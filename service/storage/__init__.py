@@ -38,6 +38,7 @@ from service.storage.records import (
     RecordResult,
     StoreError,
     TrialCounts,
+    TrialHistory,
     TrialRow,
     UnknownJob,
 )
@@ -72,6 +73,7 @@ __all__ = [
     "Store",
     "StoreError",
     "TrialCounts",
+    "TrialHistory",
     "TrialRow",
     "UnknownJob",
     "trial_means",

@@ -87,6 +87,7 @@ from service.storage.records import (
     NewCampaign,
     RecordResult,
     TrialCounts,
+    TrialHistory,
     TrialRow,
 )
 
@@ -253,6 +254,12 @@ class Store(ABC):
     ) -> list[TrialRow]:
         """Trials of a campaign (NotFound if it does not exist), by seq or completion order;
         ``after_seq``: only those with a higher seq (keyset paging, with ``order="seq"``)."""
+
+    @abstractmethod
+    def trial_history(self, campaign_id: int) -> TrialHistory:
+        """What a rebuild of the campaign's strategy reads, in one read (NotFound if the
+        campaign does not exist): the same trials, order and values as ``list_trials(
+        campaign_id, order="completion")``, without the columns a rebuild never reads."""
 
     @abstractmethod
     def best_trial(self, campaign_id: int) -> TrialRow | None:

@@ -175,6 +175,28 @@ class TrialCounts:
 
 
 @dataclass(frozen=True)
+class TrialHistory:
+    """What a fixed-executions campaign's strategy is told before an ask
+    (``Store.trial_history``): the columns of its trials that a rebuild reads, nothing else.
+
+    The engine reads this before every refill; the whole :class:`TrialRow` list (parameters,
+    timestamps, execution and conflict counts) cost it four times as much per refill, and
+    under load that read was over a third of the engine process's CPU.
+    """
+
+    #: completed trials in completion order: (θ in [-1, 1]^dim, trial means as
+    #: ``TrialRow.metrics``, dropped)
+    told: list[tuple[list[float], dict[str, float | None], bool]]
+    #: θ of the trials queued or leased, in seq order
+    pending: list[list[float]]
+    #: ``proposal_ei`` of the completed, queued and leased trials that have one, in seq order
+    #: (the stop rule's evidence)
+    ei_trace: list[float]
+    #: the campaign's highest trial seq (cancelled trials included), 0 before its first
+    last_seq: int
+
+
+@dataclass(frozen=True)
 class TrialRow:
     id: int
     campaign_id: int

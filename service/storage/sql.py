@@ -50,6 +50,7 @@ from service.storage.records import (
     NotFound,
     RecordResult,
     TrialCounts,
+    TrialHistory,
     TrialRow,
     UnknownJob,
     conflict_policy,
@@ -134,6 +135,15 @@ _N_CONFLICTS = (
     .scalar_subquery()
 )
 """Conflicting results stored for the outer query's trial."""
+
+_TRIAL_HISTORY = (
+    select(TrialModel.seq, TrialModel.state, TrialModel.theta, TrialModel.metrics,
+           TrialModel.dropped, TrialModel.proposal_ei)
+    .where(TrialModel.campaign_id == bindparam("b_campaign"))
+    # list_trials' completion order: completed trials by completion, then the rest by id
+    .order_by(TrialModel.completed_at.is_(None), TrialModel.completed_at, TrialModel.id)
+)
+"""``Store.trial_history``'s one read: the six columns a strategy rebuild uses."""
 
 # trial_counts' three counts, built once (``ids``: the campaigns, an expanding IN list)
 _COUNT_BY_STATE = (
@@ -1015,6 +1025,27 @@ class SqlStore(Store):
             if s.get(CampaignModel, campaign_id) is None:
                 raise NotFound(f"campaign {campaign_id} not found")
             return [_trial_row(r, r.n_done, r.n_conflicts) for r in s.execute(q)]
+
+    def trial_history(self, campaign_id: int) -> TrialHistory:
+        told: list[tuple[list[float], dict[str, float | None], bool]] = []
+        pending: list[list[float]] = []
+        eis: list[tuple[int, float]] = []
+        last_seq = 0
+        with self.db.read() as s:
+            rows = s.execute(_TRIAL_HISTORY, {"b_campaign": campaign_id}).all()
+            if not rows and s.get(CampaignModel, campaign_id) is None:
+                raise NotFound(f"campaign {campaign_id} not found")
+        for seq, state, theta, metrics, dropped, ei in rows:
+            last_seq = max(last_seq, seq)
+            if state == "completed":
+                told.append(([float(x) for x in theta], _trial_metrics(metrics), bool(dropped)))
+            elif state in ("queued", "leased"):
+                pending.append([float(x) for x in theta])
+            else:
+                continue  # cancelled: neither told nor evidence
+            if ei is not None:
+                eis.append((seq, ei))
+        return TrialHistory(told, pending, [ei for _, ei in sorted(eis)], last_seq)
 
     def best_trial(self, campaign_id: int) -> TrialRow | None:
         q = (

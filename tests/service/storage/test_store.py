@@ -431,6 +431,39 @@ def test_trial_means_dropped_and_best(store: SqlStore, queue: Queue) -> None:
     assert by_completion == [1, 2, 3]
 
 
+def test_trial_history_is_what_list_trials_holds_for_a_rebuild(
+    store: SqlStore, make_campaign: Callable[..., NewCampaign]
+) -> None:
+    c = store.create_campaign(make_campaign(budget=6, parallel_trials=6, executions_per_trial=1))
+    empty = store.trial_history(c.id)
+    assert (empty.told, empty.pending, empty.ei_trace, empty.last_seq) == ([], [], [], 0)
+    store.add_trials(c.id, [([0.1 * k] * 6, {"k": k}) for k in range(1, 6)],
+                     ei=[0.5, None, 0.25, 0.125, None])
+    first, second, third = (store.take_lease(f"a{k}", ANY_SIM) for k in range(3))
+    assert first is not None and second is not None and third is not None
+    # completed out of seq order, the second one dropped (no observation); the third stays
+    # leased, the last two queued
+    store.record_execution(second.job_id, second.trial_id, 0, {**METRICS, "ape": 0.5}, "a1")
+    store.record_execution(first.job_id, first.trial_id, 0, {**METRICS, "n_obs": 0}, "a0")
+    history = store.trial_history(c.id)
+    trials = store.list_trials(c.id, order="completion")
+    done = [t for t in trials if t.state == "completed"]
+    assert [t.seq for t in done] == [2, 1]
+    assert history.told == [(t.theta, t.metrics, t.dropped) for t in done]
+    assert history.told[1][2] and not history.told[0][2]
+    assert history.pending == [t.theta for t in trials if t.state in ("queued", "leased")]
+    assert len(history.pending) == 3
+    assert history.ei_trace == [0.5, 0.25, 0.125]  # seq order, Nones left out
+    assert history.last_seq == 5
+    # Cancelled trials are neither told nor evidence, but their seq is still taken.
+    store.cancel_campaign(c.id)
+    cancelled = store.trial_history(c.id)
+    assert cancelled.told == history.told and cancelled.pending == []
+    assert cancelled.ei_trace == [0.5] and cancelled.last_seq == 5
+    with pytest.raises(NotFound):
+        store.trial_history(c.id + 1)
+
+
 def test_cancel_campaign(store: SqlStore, queue: Queue) -> None:
     cid = queue(store, 3, executions_per_trial=2)
     lease = store.take_lease("a", ANY_SIM)
