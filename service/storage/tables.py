@@ -518,7 +518,9 @@ class Database:
                     self._batch.failed = True
                 raise
             # Core UPDATEs bypass the ORM's identity map: the next write of the batch must
-            # read rows as they are now, as a fresh transaction would.
+            # read rows as they are now, as a fresh transaction would. Flushed first: expiring
+            # an object discards its unflushed changes (add_trials' "pending" -> "running").
+            outer.flush()
             outer.expire_all()
             return
         with (

@@ -7,6 +7,7 @@ import math
 import threading
 from collections import Counter
 from collections.abc import Callable
+from contextlib import nullcontext
 from dataclasses import replace
 from datetime import timedelta
 from typing import TYPE_CHECKING
@@ -216,9 +217,11 @@ def test_duplicate_report_is_idempotent(store: SqlStore, queue: Queue) -> None:
     assert not store.get_lease(lease.job_id).active
 
 
-def _conflicted_trial(store: SqlStore, queue: Queue, policy: str | None) -> tuple[int, int]:
+def _conflicted_trial(store: SqlStore, queue: Queue, policy: str | None, *,
+                     in_batch: bool = False) -> tuple[int, int]:
     """A running campaign whose one trial (2 executions) completed, then got a second,
-    different result for execution 0 from another agent after a re-lease; (campaign, trial)."""
+    different result for execution 0 from another agent after a re-lease; (campaign, trial).
+    ``in_batch``: that last report is made inside a group commit (``store.batch()``)."""
     options = {} if policy is None else {"conflicts": policy}
     cid = queue(store, 1, executions_per_trial=2, budget=2, parallel_trials=1, options=options)
     now = utcnow()
@@ -234,7 +237,9 @@ def _conflicted_trial(store: SqlStore, queue: Queue, policy: str | None) -> tupl
     assert store.get_trial(first.trial_id).state == "completed"
     # a's late result of execution 0 disagrees (a poisoned or non-deterministic run).
     poisoned = {**METRICS, "ape": 1e-6, "sse": 1e-6}
-    assert store.record_execution(first.job_id, first.trial_id, 0, poisoned, "a") == "conflict"
+    with store.batch() if in_batch else nullcontext():
+        assert store.record_execution(first.job_id, first.trial_id, 0, poisoned, "a") == (
+            "conflict")
     return cid, first.trial_id
 
 
@@ -311,6 +316,23 @@ def test_conflict_policy_drop_and_keep_first(store: SqlStore, queue: Queue) -> N
     assert store.list_conflicts(tid)[0].action == "kept"
     best = store.best_trial(cid)
     assert best is not None and best.id == tid and best.conflicts == 1
+
+
+def test_writes_inside_a_batch_keep_their_changes_to_loaded_rows(
+    store: SqlStore, queue: Queue, make_campaign: Callable[..., NewCampaign]
+) -> None:
+    """A write of a group commit that changes a row it loaded (the campaign's status, a
+    trial's drop) must not lose the change when the batch expires its objects for the next
+    write."""
+    _, tid = _conflicted_trial(store, queue, "drop", in_batch=True)
+    trial = store.get_trial(tid)
+    assert trial.dropped and trial.conflicts == 1
+    c = store.create_campaign(make_campaign(budget=2, parallel_trials=2))
+    with store.batch():
+        (added,) = store.add_trials(c.id, [([0.1] * 6, {})])
+        store.add_trials(c.id, [([0.2] * 6, {})], expect_last_seq=added.seq)
+    assert store.get_campaign(c.id).status == "running"
+    assert [t.seq for t in store.list_trials(c.id)] == [1, 2]
 
 
 def test_a_conflict_before_the_trial_completes_keeps_it_dropped(
