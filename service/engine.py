@@ -115,6 +115,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validat
 from perception.metrics import OPTIONAL_METRIC_NAMES, ExecutionMetrics
 from robot_agent.contract import messages as wire
 from robot_agent.contract.messages import Capabilities, ExecutionResult, JobRequest, ResultAck
+from service.group_commit import GroupCommit
 from service.identity import AgentIdentity
 from service.proposal_processes import proposal_pool
 from service.settings import Settings, get_settings
@@ -495,6 +496,12 @@ class Engine:
         self._proposing_lock = threading.Lock()
         # marks the worker thread itself (stop() clears self._thread before the worker ends)
         self._local = threading.local()
+        # The proposal threads' inserts, committed together when several are ready at once
+        # (service.group_commit): each insert is a short write transaction whose fixed cost
+        # (the SQLite write slot, BEGIN, COMMIT; a WAL flush on PostgreSQL) is most of it, and
+        # under load the engine's one-per-refill transactions held SQLite's one write slot for
+        # about a third of the time, while the dispatcher's pulls and reports waited for it.
+        self._refills = GroupCommit(store.batch)
         # agent name -> (capabilities, when last written to the store), see _touch_agent
         self._seen: dict[str, tuple[Capabilities, datetime]] = {}
         self._seen_lock = threading.Lock()
@@ -711,9 +718,9 @@ class Engine:
         # expect_last_seq: when another server added trials since our read, ours are
         # dropped (they did not know of its θ); the next tick proposes from the new state.
         policy = _policy(c)
-        added = self.store.add_trials(c.id, proposals, now=self._clock(), expect_last_seq=last_seq,
-                                      executions=policy.min if policy.adaptive else None,
-                                      ei=eis)
+        added = self._refills.run(lambda: self.store.add_trials(
+            c.id, proposals, now=self._clock(), expect_last_seq=last_seq,
+            executions=policy.min if policy.adaptive else None, ei=eis))
         log.debug("campaign %s: queued trials %s", c.id, [t.seq for t in added])
 
     def _race(self, c: CampaignRow) -> bool:
