@@ -15,7 +15,17 @@ from functools import lru_cache
 from typing import Any, Literal, TypeVar
 
 import numpy as np
-from sqlalchemy import bindparam, case, func, insert, literal, select, union_all, update
+from sqlalchemy import (
+    Connection,
+    bindparam,
+    case,
+    func,
+    insert,
+    literal,
+    select,
+    union_all,
+    update,
+)
 from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import Session
 
@@ -135,6 +145,25 @@ _N_CONFLICTS = (
     .scalar_subquery()
 )
 """Conflicting results stored for the outer query's trial."""
+
+_TRIAL_TALLY = select(
+    func.coalesce(func.sum(case((TrialModel.state != "cancelled", 1), else_=0)), 0),
+    func.coalesce(func.sum(case((TrialModel.state.in_(("queued", "leased")), 1), else_=0)), 0),
+    func.coalesce(func.max(TrialModel.seq), 0),
+).where(TrialModel.campaign_id == bindparam("b_campaign"))
+"""add_trials' check of a campaign: trials used (not cancelled), in flight, and its last seq."""
+
+_IN_FLIGHT_THETAS = select(TrialModel.theta).where(
+    TrialModel.campaign_id == bindparam("b_campaign"),
+    TrialModel.state.in_(("queued", "leased")),
+)
+
+_HELD_LEASES = (
+    select(LeaseModel.id, LeaseModel.trial_id)
+    .where(LeaseModel.active.is_(True), LeaseModel.agent == bindparam("b_agent"))
+    .order_by(LeaseModel.created_at.desc(), LeaseModel.id)
+)
+"""take_lease: the active leases of the pulling agent, newest first."""
 
 _TRIAL_HISTORY = (
     select(TrialModel.seq, TrialModel.state, TrialModel.theta, TrialModel.metrics,
@@ -347,6 +376,17 @@ def _campaign_row(m: CampaignModel) -> CampaignRow:
     )
 
 
+def _core(s: Session) -> Connection:
+    """The connection of session ``s``'s transaction, for the hot paths' Core statements.
+
+    ``Connection.execute`` skips the ORM's handling of a statement that loads no entities:
+    about 50 µs a statement here (136 -> 82 µs), and a report runs five, a pull six. Pending
+    ORM changes are flushed first, as ``Session.execute`` would before it runs anything.
+    """
+    s.flush()
+    return s.connection()
+
+
 def _trial_row(m: TrialModel | Any, executions_recorded: int, conflicts: int = 0) -> TrialRow:
     """From an ORM object or a Core row of the trials table (same attribute names)."""
     return TrialRow(
@@ -554,7 +594,7 @@ class SqlStore(Store):
 
     @staticmethod
     def _recorded_indices(s: Session, trial_id: int) -> set[int]:
-        return set(s.scalars(_RECORDED_INDICES, {"trial_id": trial_id}))
+        return set(_core(s).scalars(_RECORDED_INDICES, {"trial_id": trial_id}))
 
     @staticmethod
     def _conflict_count(s: Session, trial_id: int) -> int:
@@ -894,32 +934,16 @@ class SqlStore(Store):
                 c = self._lock_campaign(s, campaign_id)
                 if c.status not in ACTIVE_STATUSES:
                     return []
-                used, in_flight, last_seq = s.execute(
-                    select(
-                        func.coalesce(
-                            func.sum(case((TrialModel.state != "cancelled", 1), else_=0)), 0
-                        ),
-                        func.coalesce(
-                            func.sum(case((TrialModel.state.in_(("queued", "leased")), 1),
-                                          else_=0)), 0
-                        ),
-                        func.coalesce(func.max(TrialModel.seq), 0),
-                    ).where(TrialModel.campaign_id == campaign_id)
-                ).one()
+                used, in_flight, last_seq = _core(s).execute(
+                    _TRIAL_TALLY, {"b_campaign": campaign_id}).one()
                 if expect_last_seq is not None and int(last_seq) != expect_last_seq:
                     return []  # another proposer was first: propose again from its trials
                 # A baseline trial (the robot's current parameters) runs on top of the budget.
                 extra = 1 if (c.options or {}).get("baseline") is not None else 0
                 room = max(0, min(c.budget + extra - int(used),
                                   c.parallel_trials - int(in_flight)))
-                taken = {
-                    tuple(t) for t in s.scalars(
-                        select(TrialModel.theta).where(
-                            TrialModel.campaign_id == campaign_id,
-                            TrialModel.state.in_(("queued", "leased")),
-                        )
-                    )
-                }
+                taken = {tuple(t) for t in _core(s).scalars(_IN_FLIGHT_THETAS,
+                                                              {"b_campaign": campaign_id})}
                 fresh: list[tuple[list[float], dict[str, Any], float | None]] = []
                 for (theta, params), ei_k in zip(proposals, eis, strict=False):
                     key = tuple(float(x) for x in theta)
@@ -938,7 +962,7 @@ class SqlStore(Store):
                     return []
                 # One Core INSERT ... RETURNING for the lot: ORM units of work were a fifth
                 # of the engine process's CPU under load.
-                added = s.execute(_INSERT_TRIALS, new).all()
+                added = _core(s).execute(_INSERT_TRIALS, new).all()
                 if c.status == "pending":
                     c.status = "running"
                     c.updated_at = now
@@ -1032,7 +1056,7 @@ class SqlStore(Store):
         eis: list[tuple[int, float]] = []
         last_seq = 0
         with self.db.read() as s:
-            rows = s.execute(_TRIAL_HISTORY, {"b_campaign": campaign_id}).all()
+            rows = _core(s).execute(_TRIAL_HISTORY, {"b_campaign": campaign_id}).all()
             if not rows and s.get(CampaignModel, campaign_id) is None:
                 raise NotFound(f"campaign {campaign_id} not found")
         for seq, state, theta, metrics, dropped, ei in rows:
@@ -1196,18 +1220,14 @@ class SqlStore(Store):
                 # is a second process under its name. Its missing executions go back to the
                 # queue now instead of at its expiry. An agent whose capabilities say it runs
                 # ``max_leases`` jobs at once keeps its newest max_leases - 1.
-                held = s.execute(
-                    select(LeaseModel.id, LeaseModel.trial_id)
-                    .where(LeaseModel.active.is_(True), LeaseModel.agent == agent_name)
-                    .order_by(LeaseModel.created_at.desc(), LeaseModel.id)
-                ).all()
+                held = _core(s).execute(_HELD_LEASES, {"b_agent": agent_name}).all()
                 for job_id, trial_id in held[max(1, capabilities.max_leases) - 1:]:
                     self._end_lease_in(s, job_id, trial_id, "superseded", now, False)
                 # Which campaigns this agent may serve is the contract's one rule
                 # (Capabilities.can_run), applied to the few running campaigns; the trial is
                 # then picked in SQL among theirs.
                 eligible = [
-                    cid for cid, system, context, objective, options in s.execute(_RUNNING)
+                    cid for cid, system, context, objective, options in _core(s).execute(_RUNNING)
                     if capabilities.can_run(system, context, _needs_ground_truth(objective),
                                             akf=(options or {}).get("akf", DEFAULT_FILTER))
                 ]
@@ -1229,16 +1249,15 @@ class SqlStore(Store):
                         self._complete_trial(s, trial.id, campaign.objective, now,
                                              bool(trial.dropped))
                         continue
-                    flipped = s.execute(_FLIP_TO_LEASED, {"b_trial_id": trial.id, "b_now": now},
-                                        execution_options={"synchronize_session": False}
-                                        ).rowcount
+                    flipped = _core(s).execute(
+                        _FLIP_TO_LEASED, {"b_trial_id": trial.id, "b_now": now}).rowcount
                     if flipped != 1:
                         # Taken by a writer outside this process's lock: try the next one.
                         s.expire(trial)
                         continue
                     job_id = uuid.uuid4().hex
                     expires = now + timedelta(seconds=lease_seconds)
-                    s.execute(_INSERT_LEASE, {
+                    _core(s).execute(_INSERT_LEASE, {
                         "id": job_id, "trial_id": trial.id, "agent": agent_name,
                         "executions": missing, "expires_at": expires, "active": True,
                         "created_at": now, "ended_at": None, "end_reason": None,
@@ -1297,7 +1316,7 @@ class SqlStore(Store):
                 target = self._report_target(s, job_id, trial_id, index, agent)
                 done = self._recorded_indices(s, trial_id)
                 if index in done:
-                    first = s.execute(_STORED_EXECUTION,
+                    first = _core(s).execute(_STORED_EXECUTION,
                                       {"trial_id": trial_id, "index": index}).one()
                     if same_result(first.metrics or {}, values):
                         return "duplicate"
@@ -1308,7 +1327,7 @@ class SqlStore(Store):
                     self._record_conflict(s, trial, campaign, index, values, agent, job_id,
                                           started_at, finished_at, now, first.agent)
                     return "conflict"
-                s.execute(_INSERT_EXECUTION, {
+                _core(s).execute(_INSERT_EXECUTION, {
                     "trial_id": trial_id, "exec_index": index, "metrics": values,
                     "agent": agent, "job_id": job_id, "started_at": started_at,
                     "finished_at": finished_at, "recorded_at": now,
@@ -1337,7 +1356,7 @@ class SqlStore(Store):
         # One read: the trial (locked first: lock order campaign -> trial -> lease; every
         # change to a lease happens under its trial's lock, so the lease read with it is
         # current), its campaign and the job's lease.
-        found = s.execute(_REPORT_LOCK, {"job_id": job_id, "trial_id": trial_id}).first()
+        found = _core(s).execute(_REPORT_LOCK, {"job_id": job_id, "trial_id": trial_id}).first()
         if found is None or found.id is None:
             lease_m = s.get(LeaseModel, job_id)
             if lease_m is None:
@@ -1379,16 +1398,15 @@ class SqlStore(Store):
         # The lease row carries its failed indices: no extra read on the report's hot path.
         todo = set(lease.executions) - done - set(lease.failed)
         if not todo:
-            s.execute(_END_LEASE_DONE, {"b_job_id": lease.id, "b_now": now})
+            _core(s).execute(_END_LEASE_DONE, {"b_job_id": lease.id, "b_now": now})
             if not set(lease.executions) <= done:
-                s.execute(_REQUEUE_LEASED, {"b_trial_id": lease.trial_id, "b_now": now},
-                          execution_options={"synchronize_session": False})
+                _core(s).execute(_REQUEUE_LEASED, {"b_trial_id": lease.trial_id, "b_now": now})
                 log.info("lease %s of trial %s done with failed executions; they are queued "
                          "again", lease.id, lease.trial_id)
         elif extend_lease_seconds is not None:
             expires = now + timedelta(seconds=extend_lease_seconds)
             if expires > lease.expires_at:
-                s.execute(_EXTEND_LEASE, {"b_job_id": lease.id, "b_expires_at": expires})
+                _core(s).execute(_EXTEND_LEASE, {"b_job_id": lease.id, "b_expires_at": expires})
 
     def record_failure(
         self,
@@ -1566,16 +1584,17 @@ class SqlStore(Store):
         """Store a trial's means and end its leases (the caller holds the trial's lock).
         ``dropped_before``: the trial was dropped for a conflict (policy ``drop``) before it
         completed, and stays dropped."""
-        rows = [_Metrics(m) for m in s.scalars(_TRIAL_EXECUTION_METRICS, {"trial_id": trial_id})]
+        rows = [_Metrics(m) for m in _core(s).scalars(_TRIAL_EXECUTION_METRICS,
+                                                    {"trial_id": trial_id})]
         means, dropped = trial_means(rows)
         dropped = dropped or dropped_before
         raw = means.get(objective)
-        s.execute(_COMPLETE_TRIAL, {
+        conn = _core(s)
+        conn.execute(_COMPLETE_TRIAL, {
             "b_trial_id": trial_id, "b_metrics": means, "b_dropped": dropped, "b_now": now,
             "b_objective_value": raw if objectives.is_valid_raw(objective, raw) else None,
-        }, execution_options={"synchronize_session": False})
-        s.execute(_END_TRIAL_LEASES, {"b_trial_id": trial_id, "b_now": now},
-                  execution_options={"synchronize_session": False})
+        })
+        conn.execute(_END_TRIAL_LEASES, {"b_trial_id": trial_id, "b_now": now})
 
     def _end_lease(self, job_id: str, trial_id: int, reason: str, now: datetime,
                    expired_only: bool) -> bool:
