@@ -56,6 +56,12 @@ log = logging.getLogger("apetune.dispatch")
 
 GROUP_BATCHES_POSTGRESQL = 4
 """Group commits in flight at once on PostgreSQL (row locks let them overlap; SQLite: one)."""
+DISPATCH_WORKERS = 64
+"""Threads serving pulls and reports by default. Each request holds one while it waits for
+its group commit, so the workers bound a batch: with 16, 50 busy agents got batches of ~8
+calls, and SQLite's fixed cost per transaction (the write slot, BEGIN, COMMIT: ~4 ms of ~17)
+was paid for every 8; with 64, batches of ~24 and ×1.2-1.4 the executions/s
+(``benchmarks/bench_load.py``, docs/BENCHMARKS.md). Idle workers cost nothing but a stack."""
 
 def server_config(settings: Settings) -> zenoh.Config:
     """The server's Zenoh config from settings (``zenoh_mode``, ``zenoh_listen``, ...)."""
@@ -91,12 +97,13 @@ class Dispatcher:
     """Serve an Engine to Zenoh agents. ``start()`` opens the session, ``close()`` ends it.
 
     ``workers`` bounds concurrent engine calls (default ``settings.dispatch_workers``, else
-    16). Pulls and reports go through one :class:`~service.group_commit.GroupCommit`: while
-    one transaction commits, the requests that arrive wait and are committed together in the
-    next (at most ``settings.dispatch_group_commit``), and each is answered after that commit;
+    ``DISPATCH_WORKERS``). Pulls and reports go through one
+    :class:`~service.group_commit.GroupCommit`: while one transaction commits, the requests
+    that arrive wait and are committed together in the next (at most
+    ``settings.dispatch_group_commit``), and each is answered after that commit;
     ``settings.dispatch_group_batches`` at a time (default one on SQLite,
-    ``GROUP_BATCHES_POSTGRESQL`` on PostgreSQL).
-    Beyond ``max_pending`` queries waiting or in progress, new ones
+    ``GROUP_BATCHES_POSTGRESQL`` on PostgreSQL). Beyond ``max_pending`` queries waiting or in
+    progress, new ones
     are answered ``unavailable`` (retryable) at once. ``retry_after`` is the hint sent with an
     empty JobReply (default ``settings.agent_backoff_min_seconds``).
     """
@@ -126,7 +133,7 @@ class Dispatcher:
         self.keys = wire.KeyExprs(settings.zenoh_key_prefix)
         self._config = config
         if workers is None:
-            workers = settings.dispatch_workers or 16
+            workers = settings.dispatch_workers or DISPATCH_WORKERS
         self._workers = max(1, int(workers))
         # SQLite has one writer at a time: a second batch would only wait for the first.
         batches = settings.dispatch_group_batches or (

@@ -96,7 +96,7 @@ class Settings(BaseSettings):
     )
     dispatch_workers: int | None = Field(
         default=None, ge=1, le=256,
-        description="threads serving Zenoh pulls and reports (default 16): the requests that "
+        description="threads serving Zenoh pulls and reports (default 64): the requests that "
         "wait while one transaction commits are committed together in the next one",
     )
     dispatch_group_commit: int = Field(
