@@ -92,6 +92,7 @@ T = TypeVar("T")
 _TRIALS = TrialModel.__table__
 _EXECUTIONS = ExecutionModel.__table__
 _LEASES = LeaseModel.__table__
+_CAMPAIGNS = CampaignModel.__table__
 
 _RUNNING = select(
     CampaignModel.id, CampaignModel.system, CampaignModel.context, CampaignModel.objective,
@@ -145,6 +146,21 @@ _N_CONFLICTS = (
     .scalar_subquery()
 )
 """Conflicting results stored for the outer query's trial."""
+
+_LOCK_FOR_REFILL = (
+    select(_CAMPAIGNS.c.status, _CAMPAIGNS.c.budget, _CAMPAIGNS.c.parallel_trials,
+           _CAMPAIGNS.c.options)
+    .where(_CAMPAIGNS.c.id == bindparam("b_campaign"))
+    .with_for_update()
+)
+"""add_trials: the campaign's row, locked (serialises refills with cancel_campaign and with
+another server's refills), as the four columns a refill checks."""
+
+_START_CAMPAIGN = (
+    update(_CAMPAIGNS)
+    .where(_CAMPAIGNS.c.id == bindparam("b_campaign"), _CAMPAIGNS.c.status == "pending")
+    .values(status="running", updated_at=bindparam("b_now"))
+)
 
 _TRIAL_TALLY = select(
     func.coalesce(func.sum(case((TrialModel.state != "cancelled", 1), else_=0)), 0),
@@ -207,7 +223,6 @@ _INSERT_EXECUTION = insert(_EXECUTIONS)
 # trial's campaign and the job's lease, whatever trial that lease is for (checked after).
 # Plain columns, not ORM entities: building three entities was a tenth of a busy dispatcher's
 # CPU, and the hot path only reads them (the rare conflict loads the entities it changes).
-_CAMPAIGNS = CampaignModel.__table__
 _REPORT_LOCK = (
     select(_TRIALS.c.state, _TRIALS.c.dropped, _TRIALS.c.executions_target,
            _TRIALS.c.campaign_id, _CAMPAIGNS.c.executions_per_trial, _CAMPAIGNS.c.objective,
@@ -931,7 +946,9 @@ class SqlStore(Store):
             with self.db.write() as s:
                 # The campaign row lock serialises this with cancel_campaign and with another
                 # server process adding trials, so the checks below stay true at commit.
-                c = self._lock_campaign(s, campaign_id)
+                c = _core(s).execute(_LOCK_FOR_REFILL, {"b_campaign": campaign_id}).first()
+                if c is None:
+                    raise NotFound(f"campaign {campaign_id} not found")
                 if c.status not in ACTIVE_STATUSES:
                     return []
                 used, in_flight, last_seq = _core(s).execute(
@@ -964,8 +981,7 @@ class SqlStore(Store):
                 # of the engine process's CPU under load.
                 added = _core(s).execute(_INSERT_TRIALS, new).all()
                 if c.status == "pending":
-                    c.status = "running"
-                    c.updated_at = now
+                    _core(s).execute(_START_CAMPAIGN, {"b_campaign": campaign_id, "b_now": now})
                 # in seq order: RETURNING rows come in the parameters' order
                 # (sort_by_parameter_order), and the parameters are in seq order
                 return [_trial_row(m, 0) for m in added]

@@ -85,6 +85,8 @@ def test_add_trials_numbers_them_and_respects_budget(
     assert [t.state for t in store.list_trials(c.id)] == ["queued"] * 3
     store.cancel_campaign(c.id)
     assert store.add_trials(c.id, [([0.5] * 6, {})]) == []
+    with pytest.raises(NotFound):
+        store.add_trials(c.id + 1, [([0.5] * 6, {})])
 
 
 def test_add_trials_holds_the_parallel_cap_and_refuses_duplicate_theta(
