@@ -103,9 +103,8 @@ class Dispatcher:
     ``settings.dispatch_group_commit``), and each is answered after that commit;
     ``settings.dispatch_group_batches`` at a time (default one on SQLite,
     ``GROUP_BATCHES_POSTGRESQL`` on PostgreSQL). Beyond ``max_pending`` queries waiting or in
-    progress, new ones
-    are answered ``unavailable`` (retryable) at once. ``retry_after`` is the hint sent with an
-    empty JobReply (default ``settings.agent_backoff_min_seconds``).
+    progress, new ones are answered ``unavailable`` (retryable) at once. ``retry_after`` is the
+    hint sent with an empty JobReply (default ``settings.agent_backoff_min_seconds``).
     """
 
     def __init__(

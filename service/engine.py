@@ -676,7 +676,8 @@ class Engine:
         # was in neither, and a deterministic strategy proposed its θ again. A fixed-executions
         # campaign reads only what its rebuild uses (Store.trial_history); an adaptive one
         # needs the whole rows (its records carry every execution).
-        if _policy(c).adaptive:
+        policy = _policy(c)
+        if policy.adaptive:
             trials = self.store.list_trials(c.id, order="completion")
             done = [t for t in trials if t.state == "completed"]
             in_flight = [t for t in trials if t.state in ("queued", "leased")]
@@ -717,7 +718,6 @@ class Engine:
             return
         # expect_last_seq: when another server added trials since our read, ours are
         # dropped (they did not know of its θ); the next tick proposes from the new state.
-        policy = _policy(c)
         added = self._refills.run(lambda: self.store.add_trials(
             c.id, proposals, now=self._clock(), expect_last_seq=last_seq,
             executions=policy.min if policy.adaptive else None, ei=eis))

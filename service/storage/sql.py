@@ -944,14 +944,15 @@ class SqlStore(Store):
 
         def tx() -> list[TrialRow]:
             with self.db.write() as s:
+                conn = _core(s)  # Core statements only, no ORM object to flush between them
                 # The campaign row lock serialises this with cancel_campaign and with another
                 # server process adding trials, so the checks below stay true at commit.
-                c = _core(s).execute(_LOCK_FOR_REFILL, {"b_campaign": campaign_id}).first()
+                c = conn.execute(_LOCK_FOR_REFILL, {"b_campaign": campaign_id}).first()
                 if c is None:
                     raise NotFound(f"campaign {campaign_id} not found")
                 if c.status not in ACTIVE_STATUSES:
                     return []
-                used, in_flight, last_seq = _core(s).execute(
+                used, in_flight, last_seq = conn.execute(
                     _TRIAL_TALLY, {"b_campaign": campaign_id}).one()
                 if expect_last_seq is not None and int(last_seq) != expect_last_seq:
                     return []  # another proposer was first: propose again from its trials
@@ -959,7 +960,7 @@ class SqlStore(Store):
                 extra = 1 if (c.options or {}).get("baseline") is not None else 0
                 room = max(0, min(c.budget + extra - int(used),
                                   c.parallel_trials - int(in_flight)))
-                taken = {tuple(t) for t in _core(s).scalars(_IN_FLIGHT_THETAS,
+                taken = {tuple(t) for t in conn.scalars(_IN_FLIGHT_THETAS,
                                                               {"b_campaign": campaign_id})}
                 fresh: list[tuple[list[float], dict[str, Any], float | None]] = []
                 for (theta, params), ei_k in zip(proposals, eis, strict=False):
@@ -979,9 +980,9 @@ class SqlStore(Store):
                     return []
                 # One Core INSERT ... RETURNING for the lot: ORM units of work were a fifth
                 # of the engine process's CPU under load.
-                added = _core(s).execute(_INSERT_TRIALS, new).all()
+                added = conn.execute(_INSERT_TRIALS, new).all()
                 if c.status == "pending":
-                    _core(s).execute(_START_CAMPAIGN, {"b_campaign": campaign_id, "b_now": now})
+                    conn.execute(_START_CAMPAIGN, {"b_campaign": campaign_id, "b_now": now})
                 # in seq order: RETURNING rows come in the parameters' order
                 # (sort_by_parameter_order), and the parameters are in seq order
                 return [_trial_row(m, 0) for m in added]
