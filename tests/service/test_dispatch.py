@@ -393,3 +393,27 @@ def test_overload_is_refused_at_once_not_queued(
             assert pull(session)[0] == "ok"  # and it recovers
         finally:
             session.close()
+
+
+@pytest.mark.parametrize(("value", "message"), [
+    ("many", "valid integer"), ("0", "greater than or equal to 1"),
+    ("257", "less than or equal to 256"), ("", "valid integer"),
+])
+def test_a_bad_dispatch_worker_count_is_refused_naming_the_setting(
+    monkeypatch: pytest.MonkeyPatch, value: str, message: str
+) -> None:
+    from service.server import build_settings
+
+    monkeypatch.setenv("APETUNE_DISPATCH_WORKERS", value)
+    with pytest.raises(ValueError, match=f"dispatch_workers: .*{message}"):
+        build_settings()
+
+
+def test_dispatch_workers_default_and_setting(engine: Engine, settings: Settings) -> None:
+    """64 workers unless set: each waiting request holds one, so they bound a group commit."""
+    from service.dispatch import DISPATCH_WORKERS
+
+    assert settings.dispatch_workers is None
+    assert Dispatcher(engine, settings)._workers == DISPATCH_WORKERS == 64
+    set_to = settings.model_copy(update={"dispatch_workers": 5})
+    assert Dispatcher(engine, set_to)._workers == 5
